@@ -1,0 +1,235 @@
+"""RetoVLA = LeRobot's SmolVLA + register tokens in the action expert's cross-attention.
+
+Follows LeRobot 0.6.1 (`lerobot.policies.smolvla`). Data flow of one observation:
+
+  images --SigLIP+connector--> P (B x N x D_vlm) --SpatialContextAggregator--> R_scene (B x K x D_vlm)   eq. 1
+  R_scene --RegisterInjection--> {layer l: sigmoid(g) K_reg, sigmoid(g) V_reg}  (B x K x H_kv x d_head)
+  expert cross-attention at layer l: keys [K_vlm ; sigmoid(g) K_reg], values [V_vlm ; sigmoid(g) V_reg]   eq. 2-3
+
+R_scene and the register K/V are computed in `embed_prefix`, i.e. once per observation together with
+the VLM prefix, and reused by every flow-matching step, as the prefix K/V cache is. With K = 0 no
+module is added and every override defers to LeRobot's code, so the model is SmolVLA bit for bit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Callable
+
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching
+from lerobot.policies.smolvla.smolvlm_with_expert import SmolVLMWithExpertModel
+from lerobot.utils.import_utils import require_package
+from torch import Tensor
+
+from .configuration_retovla import RetoVLAConfig
+from .registers import RegisterInjection, SpatialContextAggregator, append_registers
+
+logger = logging.getLogger(__name__)
+
+#: State-dict prefixes of the parameters RetoVLA adds to SmolVLA (all of them; nothing else is new).
+REGISTER_PREFIXES = ("model.spatial_aggregator.", "model.register_injection.")
+_HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
+
+
+class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
+    """SmolVLA's VLM + action expert, whose expert cross-attention also sees the register K/V.
+
+    Adds behaviour only, no weights: `RetoVLAFlowMatching` re-classes the instance that LeRobot's
+    `VLAFlowMatching.__init__` builds (0.6.1 hard-codes `SmolVLMWithExpertModel` there).
+    """
+
+    #: {layer index: (sigmoid(g) K_reg, sigmoid(g) V_reg)} for the current observation; set by
+    #: `RetoVLAFlowMatching.embed_prefix`, read by the cross-attention layers until the next prefix.
+    register_kv: dict[int, tuple[Tensor, Tensor]] | None = None
+    _image_features: list[Tensor] | None = None  # collects P while a prefix is embedded
+    _injection: tuple[int, tuple[Tensor, Tensor]] | None = None
+
+    def embed_image(self, image: Tensor) -> Tensor:
+        """LeRobot's image embedding (B x 3 x H x W -> B x N_img x D_vlm), also kept as P when asked."""
+        features = super().embed_image(image)
+        if self._image_features is not None:
+            self._image_features.append(features)
+        return features
+
+    def forward_cross_attn_layer(self, model_layers, inputs_embeds, layer_idx, *args, **kwargs):
+        registers = (self.register_kv or {}).get(layer_idx)
+        if registers is None:
+            return super().forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
+        # LeRobot 0.6.1 calls the attention interface twice in a cross-attention layer when it runs
+        # without cache (training: VLM prefix self-attention, then the expert's cross-attention) and
+        # once with a filled cache (denoising: the expert only). The expert's call is the last one.
+        prefix_too = len(inputs_embeds) == 2 and not kwargs.get("past_key_values")
+        self._injection = (1 if prefix_too else 0, registers)
+        try:
+            return super().forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
+        finally:
+            self._injection = None
+
+    def get_attention_interface(self) -> Callable:
+        attend = super().get_attention_interface()
+        if self._injection is None:
+            return attend
+        expert_call, (reg_keys, reg_values) = self._injection
+        calls = itertools.count()
+
+        def attend_with_registers(mask, batch_size, head_dim, query, keys, values):
+            if next(calls) == expert_call:
+                # No RoPE on the register keys: registers summarise the whole scene and have no
+                # position (as DINOv2's registers get no position embedding). An unrotated key acts as
+                # a key at relative position 0 of the expert's queries, whose positions start at 0.
+                keys, values, mask = append_registers(keys, values, mask, reg_keys, reg_values)
+            return attend(mask, batch_size, head_dim, query, keys, values)
+
+        return attend_with_registers
+
+
+class RetoVLAFlowMatching(VLAFlowMatching):
+    """LeRobot's `VLAFlowMatching` with the Spatial Context Aggregator and the register injection."""
+
+    def __init__(self, config: RetoVLAConfig, rtc_processor=None):
+        super().__init__(config, rtc_processor=rtc_processor)
+        vlm = self.vlm_with_expert
+        vlm.__class__ = RetoVLMWithExpertModel  # adds methods only (see its docstring)
+        self.spatial_aggregator: SpatialContextAggregator | None = None
+        self.register_injection: RegisterInjection | None = None
+        k = config.num_register_tokens
+        if k == 0:
+            return
+        d_vlm = vlm.config.text_config.hidden_size
+        expert = vlm.lm_expert.config
+        self.spatial_aggregator = SpatialContextAggregator(
+            d_vlm,
+            num_registers=k,
+            num_heads=config.aggregator_num_heads or vlm.config.text_config.num_attention_heads,
+            init_std=config.register_init_std,
+        )
+        self.register_injection = RegisterInjection(
+            d_vlm,
+            num_kv_heads=expert.num_key_value_heads,
+            head_dim=expert.head_dim,
+            layers=config.injected_layers(vlm.num_vlm_layers),
+            gate_init=config.gate_init,
+        )
+
+    def embed_prefix(self, images, img_masks, lang_tokens, lang_masks, state: Tensor = None):
+        """LeRobot's prefix embedding; with registers, also R_scene and the register K/V (eq. 1-3)."""
+        vlm = self.vlm_with_expert
+        if self.spatial_aggregator is None:
+            vlm.register_kv = None
+            return super().embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
+        vlm._image_features = []
+        try:
+            prefix = super().embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
+            features = vlm._image_features
+        finally:
+            vlm._image_features = None
+        patches = torch.cat(features, dim=1)  # P: B x (cameras * N_img) x D_vlm
+        valid = torch.cat([m[:, None].expand(-1, f.shape[1]) for m, f in zip(img_masks, features, strict=True)], 1)
+        vlm.register_kv = self.register_injection(self.spatial_aggregator(patches, valid))
+        return prefix
+
+
+class RetoVLAPolicy(SmolVLAPolicy):
+    """RetoVLA for LeRobot: `--policy.type=retovla`. Everything but the model is SmolVLA's."""
+
+    config_class = RetoVLAConfig
+    name = "retovla"
+
+    def __init__(self, config: RetoVLAConfig, **kwargs):
+        # LeRobot 0.6.1's SmolVLAPolicy.__init__ with the model class swapped (it hard-codes
+        # VLAFlowMatching); the rest of SmolVLAPolicy is inherited unchanged.
+        require_package("transformers", extra="smolvla")
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self.init_rtc_processor()
+        self.model = RetoVLAFlowMatching(config, rtc_processor=self.rtc_processor)
+        self.reset()
+
+    @property
+    def register_gate(self) -> Tensor | None:
+        """sigmoid(g), the registers' current weight (None for K = 0)."""
+        injection = self.model.register_injection
+        return None if injection is None else injection.gate().detach()
+
+    def register_parameter_names(self) -> list[str]:
+        """Names of the parameters RetoVLA adds to SmolVLA."""
+        return [n for n, _ in self.named_parameters() if n.startswith(REGISTER_PREFIXES)]
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: PreTrainedConfig | None = None, **kwargs):
+        """Load a RetoVLA checkpoint, or a SmolVLA one (e.g. `lerobot/smolvla_base`) as RetoVLA.
+
+        A SmolVLA checkpoint gets the default register settings (K=2, last layer), unless `config`
+        (a `RetoVLAConfig`) says otherwise. Loading is strict: every saved weight must be used and
+        only the register parameters may be new; they are listed in a warning.
+        """
+        if config is None:
+            hub_kwargs = {
+                k: kwargs[k]
+                for k in (
+                    "force_download",
+                    "resume_download",
+                    "proxies",
+                    "token",
+                    "cache_dir",
+                    "local_files_only",
+                    "revision",
+                )
+                if k in kwargs
+            }
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+        if not isinstance(config, RetoVLAConfig):
+            config = to_retovla_config(config)
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        from lerobot.utils.device_utils import resolve_safetensors_device
+        from safetensors.torch import load_model
+
+        try:
+            missing, unexpected = load_model(
+                model, model_file, strict=False, device=resolve_safetensors_device(map_location)
+            )
+        except Exception as err:  # truncated or corrupted file, shape mismatch
+            raise ValueError(f"Could not load policy weights from {model_file}: {err}") from err
+        new = sorted(k for k in missing if k.startswith(REGISTER_PREFIXES))
+        missing = sorted(set(missing) - set(new))
+        if missing or unexpected:
+            raise ValueError(
+                f"{model_file} does not match this RetoVLA config: missing keys {missing[:10]}"
+                f"{' ...' if len(missing) > 10 else ''} ({len(missing)}), unexpected keys {sorted(unexpected)[:10]}"
+                f" ({len(unexpected)}). Was it saved with another VLM shape, num_register_tokens or register_layers?"
+            )
+        if new:
+            logger.warning(
+                "RetoVLA: %d new register parameters, initialised fresh (not in %s): %s", len(new), model_file, new
+            )
+        model.new_parameter_names = new
+        return model
+
+    def _get_default_peft_targets(self) -> dict:
+        targets = super()._get_default_peft_targets()
+        if self.model.spatial_aggregator is not None:  # the registers are new: train them in full
+            targets["modules_to_save"] = [*targets["modules_to_save"], "spatial_aggregator", "register_injection"]
+        return targets
+
+
+def to_retovla_config(config: SmolVLAConfig, **register_fields) -> RetoVLAConfig:
+    """A `RetoVLAConfig` with every field of a SmolVLA config, plus register settings."""
+    if not isinstance(config, SmolVLAConfig):
+        raise ValueError(
+            f"Cannot load a {type(config).__name__} (type {config.type!r}) checkpoint as RetoVLA; "
+            "only SmolVLA and RetoVLA checkpoints carry the weights RetoVLA is built from."
+        )
+    import dataclasses
+
+    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init}
+    return RetoVLAConfig(**fields, **register_fields)

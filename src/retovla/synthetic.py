@@ -1,0 +1,88 @@
+"""A tiny spatial toy task written as a LeRobotDataset, for tests and the quick demo.
+
+Each episode hides a target (a red square) at a random place in the image; the "hand" starts at
+the centre and the expert action moves it toward the target. `observation.state` holds the hand
+only, so where to go must be read from the pixels: a spatial task in miniature. The real offline
+benchmark (Meta-World scripted experts) lives in `retovla.sim`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+STATE_DIM = 4  # hand x, hand y, 0, 0
+ACTION_DIM = 4  # dx, dy, 0, gripper
+TASK = "reach the red square"
+
+
+def features(image_size: int, cameras: tuple[str, ...]) -> dict:
+    """LeRobot feature spec of the toy dataset."""
+    feats = {
+        f"observation.images.{cam}": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        }
+        for cam in cameras
+    }
+    feats["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
+    feats["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
+    return feats
+
+
+def render(target: np.ndarray, hand: np.ndarray, image_size: int, flip: bool = False) -> np.ndarray:
+    """HxWx3 uint8: grey table, red target square, blue hand dot; positions in [-1, 1]^2."""
+    img = np.full((image_size, image_size, 3), 110, dtype=np.uint8)
+    half = max(2, image_size // 16)
+
+    def pixel(p):
+        xy = ((p + 1) / 2 * (image_size - 1)).round().astype(int)
+        return (image_size - 1 - xy[1], xy[0]) if not flip else (xy[1], image_size - 1 - xy[0])
+
+    r, c = pixel(target)
+    img[max(0, r - half) : r + half + 1, max(0, c - half) : c + half + 1] = (220, 30, 30)
+    r, c = pixel(hand)
+    img[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2] = (30, 60, 220)
+    return img
+
+
+def expert_action(target: np.ndarray, hand: np.ndarray, max_step: float = 0.15) -> np.ndarray:
+    step = np.clip(target - hand, -max_step, max_step)
+    return np.array([step[0], step[1], 0.0, 1.0], dtype=np.float32)
+
+
+def make_toy_dataset(
+    root: str | Path,
+    episodes: int = 8,
+    frames: int = 12,
+    image_size: int = 64,
+    cameras: tuple[str, ...] = ("top",),
+    seed: int = 0,
+    repo_id: str = "local/retovla_toy",
+):
+    """Write the toy task to `root` (must not exist) and return the finalised `LeRobotDataset`."""
+    from lerobot.datasets import LeRobotDataset
+
+    rng = np.random.default_rng(seed)
+    ds = LeRobotDataset.create(
+        repo_id, fps=10, features=features(image_size, cameras), root=root, use_videos=False, robot_type="toy"
+    )
+    for _ in range(episodes):
+        target = rng.uniform(-0.8, 0.8, size=2)
+        hand = np.zeros(2)
+        for _ in range(frames):
+            action = expert_action(target, hand)
+            frame = {
+                f"observation.images.{cam}": render(target, hand, image_size, flip=i == 1)
+                for i, cam in enumerate(cameras)
+            }
+            frame["observation.state"] = np.array([hand[0], hand[1], 0.0, 0.0], dtype=np.float32)
+            frame["action"] = action
+            frame["task"] = TASK
+            ds.add_frame(frame)
+            hand = hand + action[:2]
+        ds.save_episode()
+    ds.finalize()
+    return ds

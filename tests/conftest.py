@@ -1,0 +1,76 @@
+"""Shared fixtures: a tiny VLM at a private RETOVLA_HOME, tiny policy configs and batches. CPU, offline."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+_HOME = tempfile.mkdtemp(prefix="retovla-test-home-")
+os.environ["RETOVLA_HOME"] = _HOME  # never the user's own cache
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+
+from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm  # noqa: E402
+
+IMG = 64
+STATE_DIM = 4
+ACTION_DIM = 4
+CHUNK = 6
+
+
+@pytest.fixture(scope="session")
+def tiny_vlm() -> Path:
+    return ensure_tiny_vlm("tiny")
+
+
+def camera_key(i: int) -> str:
+    return f"observation.images.cam{i}"
+
+
+def policy_fields(vlm: Path, cameras: int = 1, **overrides) -> dict:
+    """Keyword arguments of a tiny SmolVLA/RetoVLA config (whole model trained unless overridden)."""
+    inputs = {camera_key(i): PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG)) for i in range(cameras)}
+    inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
+    fields = dict(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        vlm_model_name=str(vlm),
+        resize_imgs_with_padding=(IMG, IMG),
+        chunk_size=CHUNK,
+        n_action_steps=CHUNK,
+        num_steps=3,
+        device="cpu",
+        train_expert_only=False,
+        freeze_vision_encoder=False,
+        push_to_hub=False,
+    )
+    fields.update(overrides)
+    return fields
+
+
+def make_batch(batch_size: int = 2, cameras: int = 1, seed: int = 0, with_action: bool = True) -> dict:
+    """A preprocessed batch (normalised, tokenised), as the policy sees it after its preprocessor."""
+    g = torch.Generator().manual_seed(seed)
+    batch = {camera_key(i): torch.rand(batch_size, 3, IMG, IMG, generator=g) for i in range(cameras)}
+    batch["observation.state"] = torch.randn(batch_size, STATE_DIM, generator=g)
+    batch["observation.language.tokens"] = torch.randint(5, 300, (batch_size, 7), generator=g)
+    mask = torch.ones(batch_size, 7, dtype=torch.bool)
+    mask[0, 5:] = False  # a padded instruction
+    batch["observation.language.attention_mask"] = mask
+    if with_action:
+        batch["action"] = torch.randn(batch_size, CHUNK, ACTION_DIM, generator=g)
+        batch["action_is_pad"] = torch.zeros(batch_size, CHUNK, dtype=torch.bool)
+    return batch
+
+
+def flow_inputs(batch_size: int = 2, seed: int = 1, max_action_dim: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed noise (B x chunk x max_action_dim) and time (B) for flow matching."""
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(batch_size, CHUNK, max_action_dim, generator=g)
+    time = torch.rand(batch_size, generator=g) * 0.9 + 0.05
+    return noise, time

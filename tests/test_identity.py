@@ -1,0 +1,65 @@
+"""With K = 0, RetoVLA is LeRobot's SmolVLA: same keys, same loss, same gradients, same actions, bit for bit."""
+
+import pytest
+import torch
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from conftest import flow_inputs, make_batch, policy_fields
+from lerobot_policy_retovla import RetoVLAConfig
+from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+
+
+@pytest.fixture(params=[1, 2], ids=["1cam", "2cam"])
+def pair(request, tiny_vlm):
+    cams = request.param
+    torch.manual_seed(0)
+    smol = SmolVLAPolicy(SmolVLAConfig(**policy_fields(tiny_vlm, cameras=cams)))
+    torch.manual_seed(123)  # different init on purpose: the weights come from smol below
+    reto = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm, cameras=cams), num_register_tokens=0))
+    assert list(smol.state_dict()) == list(reto.state_dict())
+    reto.load_state_dict(smol.state_dict(), strict=True)
+    return smol, reto, cams
+
+
+def test_same_state_dict_keys_and_shapes(pair):
+    smol, reto, _ = pair
+    assert {k: v.shape for k, v in smol.state_dict().items()} == {k: v.shape for k, v in reto.state_dict().items()}
+    assert reto.register_parameter_names() == []
+
+
+def test_training_loss_and_gradients_bit_identical(pair):
+    smol, reto, cams = pair
+    noise, time = flow_inputs()
+    results = []
+    for policy in (smol, reto):
+        policy.train()
+        policy.zero_grad()
+        loss, info = policy.forward(make_batch(cameras=cams), noise=noise.clone(), time=time.clone())
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+        results.append((loss.detach(), info, grads))
+    (loss_s, info_s, grads_s), (loss_r, info_r, grads_r) = results
+    assert torch.equal(loss_s, loss_r)
+    assert info_s == info_r
+    assert grads_s.keys() == grads_r.keys() and len(grads_s) > 0
+    for name in grads_s:
+        assert torch.equal(grads_s[name], grads_r[name]), name
+
+
+def test_select_action_bit_identical(pair):
+    smol, reto, cams = pair
+    noise, _ = flow_inputs()
+    actions = []
+    for policy in (smol, reto):
+        policy.eval()
+        policy.reset()
+        obs = make_batch(cameras=cams, with_action=False)
+        chunk = [policy.select_action(obs, noise=noise.clone())]
+        chunk += [policy.select_action(obs) for _ in range(3)]  # queued actions
+        actions.append(torch.stack(chunk))
+    assert torch.equal(actions[0], actions[1])
+    # and the check has teeth: a different noise gives different actions
+    smol.reset()
+    other = smol.select_action(make_batch(cameras=cams, with_action=False), noise=noise + 1)
+    assert not torch.equal(other, actions[0][0])

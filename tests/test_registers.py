@@ -1,0 +1,98 @@
+"""The paper's modules on their own (torch only): aggregator (eq. 1), gate, injection (eq. 2-3)."""
+
+import math
+
+import pytest
+import torch
+
+from lerobot_policy_retovla.registers import (
+    RegisterGate,
+    RegisterInjection,
+    SpatialContextAggregator,
+    append_registers,
+)
+
+
+@pytest.mark.parametrize("k", [1, 2, 16])
+def test_aggregator_shapes_and_init(k):
+    torch.manual_seed(0)
+    agg = SpatialContextAggregator(dim=32, num_registers=k, num_heads=4, init_std=0.02)
+    assert agg.registers.shape == (k, 32) and agg.num_registers == k
+    assert 0.005 < agg.registers.std().item() < 0.06 or k == 1
+    out = agg(torch.randn(3, 20, 32))
+    assert out.shape == (3, k, 32) and torch.isfinite(out).all()
+
+
+def test_aggregator_ignores_padded_patches_and_zeroes_empty_samples():
+    torch.manual_seed(0)
+    agg = SpatialContextAggregator(dim=16, num_registers=2, num_heads=2)
+    patches = torch.randn(2, 10, 16)
+    valid = torch.ones(2, 10, dtype=torch.bool)
+    valid[0, 6:] = False  # second camera of sample 0 is padding
+    valid[1] = False  # sample 1 has no camera at all
+    out = agg(patches, valid)
+    changed = patches.clone()
+    changed[0, 6:] = 100 * torch.randn(4, 16)
+    changed[1] = torch.randn(10, 16)
+    again = agg(changed, valid)
+    assert torch.allclose(out[0], again[0], atol=1e-6)
+    assert torch.equal(out[1], torch.zeros(2, 16)) and torch.equal(again[1], torch.zeros(2, 16))
+    # the valid patches do matter
+    changed[0, :6] += torch.randn(6, 16)  # (a constant shift would be normed away)
+    assert not torch.allclose(agg(changed, valid)[0], out[0], atol=1e-4)
+
+
+def test_aggregator_is_attention_over_patches():
+    """With one head and identity projections, R_scene is the softmax-weighted mean of the normed patches."""
+    torch.manual_seed(0)
+    d = 8
+    agg = SpatialContextAggregator(dim=d, num_registers=1, num_heads=1)
+    with torch.no_grad():
+        agg.attn.in_proj_weight.copy_(torch.cat([torch.eye(d)] * 3))
+        agg.attn.in_proj_bias.zero_()
+        agg.attn.out_proj.weight.copy_(torch.eye(d))
+        agg.attn.out_proj.bias.zero_()
+    p = torch.randn(1, 5, d)
+    kv = agg.norm(p)
+    w = torch.softmax(agg.registers @ kv[0].T / math.sqrt(d), dim=-1)
+    assert torch.allclose(agg(p)[0], w @ kv[0], atol=1e-5)
+
+
+def test_heads_must_divide_width():
+    with pytest.raises(ValueError, match="must divide"):
+        SpatialContextAggregator(dim=30, num_registers=2, num_heads=4)
+
+
+def test_gate_is_sigmoid_of_g_with_override():
+    gate = RegisterGate(init=2.0)
+    assert gate().item() == pytest.approx(1 / (1 + math.exp(-2.0)))
+    gate.override = 0.25
+    assert gate().item() == 0.25
+    gate.override = None
+    assert gate().item() == pytest.approx(0.8808, abs=1e-4)
+
+
+def test_injection_scales_by_gate_and_has_one_projection_pair_per_layer():
+    torch.manual_seed(0)
+    inj = RegisterInjection(dim=16, num_kv_heads=2, head_dim=4, layers=[1, 3], gate_init=0.0)
+    r = torch.randn(3, 2, 16)
+    kv = inj(r)
+    assert sorted(kv) == [1, 3]
+    k1, v1 = kv[1]
+    assert k1.shape == (3, 2, 2, 4) and v1.shape == (3, 2, 2, 4)
+    expected = 0.5 * inj.k_proj["1"](r).view(3, 2, 2, 4)
+    assert torch.allclose(k1, expected)
+    inj.gate.override = 0.0
+    k0, v0 = inj(r)[3]
+    assert torch.equal(k0, torch.zeros_like(k0)) and torch.equal(v0, torch.zeros_like(v0))
+
+
+def test_append_registers_concatenates_after_vlm_and_unmasks_registers():
+    keys, values = torch.randn(2, 5, 2, 4), torch.randn(2, 5, 2, 4)
+    mask = torch.zeros(2, 3, 5, dtype=torch.bool)
+    mask[:, :, :2] = True
+    rk, rv = torch.randn(2, 2, 2, 4), torch.randn(2, 2, 2, 4)
+    k, v, m = append_registers(keys, values, mask, rk, rv)
+    assert k.shape == (2, 7, 2, 4) and m.shape == (2, 3, 7)
+    assert torch.equal(k[:, :5], keys) and torch.equal(k[:, 5:], rk) and torch.equal(v[:, 5:], rv)
+    assert torch.equal(m[:, :, :5], mask) and m[:, :, 5:].all()
