@@ -91,20 +91,21 @@ class RetoVLAConfig(SmolVLAConfig):
 
     @staticmethod
     def _normalise_register_layers(value: list[int] | str) -> list[int] | str:
+        error = f"register_layers must be 'last', 'all' or a list of layer indices; got {value!r}."
         if isinstance(value, str):
-            text = value.strip()
-            if text in REGISTER_LAYER_CHOICES:
-                return text
+            if value.strip() in REGISTER_LAYER_CHOICES:
+                return value.strip()
             try:  # "1,3" or "[1, 3]" from a command line or an old config
-                return [int(part) for part in text.strip("[]").split(",") if part.strip()]
+                value = [int(part) for part in value.strip().strip("[]").split(",") if part.strip()]
             except ValueError:
-                pass
-            raise ValueError(f"register_layers must be 'last', 'all' or a list of layer indices; got {value!r}.")
-        if isinstance(value, list | tuple) and all(isinstance(i, int) and not isinstance(i, bool) for i in value):
-            if not value:
-                raise ValueError("register_layers is an empty list; give at least one layer index, 'last' or 'all'.")
-            return sorted(set(value))
-        raise ValueError(f"register_layers must be 'last', 'all' or a list of layer indices; got {value!r}.")
+                raise ValueError(error) from None
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(i, int) and not isinstance(i, bool) for i in value
+        ):
+            raise ValueError(error)
+        if not value:
+            raise ValueError("register_layers is an empty list; give at least one layer index, 'last' or 'all'.")
+        return sorted(set(value))
 
     def injected_layers(self, num_vlm_layers: int) -> list[int]:
         """The layer indices that receive register keys/values, for a VLM cut to `num_vlm_layers`.

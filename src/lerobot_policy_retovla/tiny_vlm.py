@@ -63,13 +63,16 @@ class TinyVLMSpec:
     vision_hidden: int = 32
     vision_layers: int = 2
     vision_heads: int = 2
+    vision_intermediate: int = 64
     text_hidden: int = 64
     text_layers: int = 4
     text_heads: int = 4
     text_kv_heads: int = 2
     text_intermediate: int = 128
-    vocab_size: int = 512
+    vocab_size: int = 512  # of the trained tokenizer
+    model_vocab_size: int | None = None  # embedding rows; None = the tokenizer's size
     seed: int = 0
+    with_weights: bool = True  # False: config + tokenizer only (enough for load_vlm_weights=False)
 
     @property
     def tokens_per_image(self) -> int:
@@ -80,6 +83,24 @@ class TinyVLMSpec:
 PRESETS: dict[str, TinyVLMSpec] = {
     "tiny": TinyVLMSpec(),
     "tiny-96": TinyVLMSpec(image_size=96, patch_size=12),
+    # SmolVLM2-500M-Video-Instruct's shape (random weights, toy tokenizer): for parameter counts and
+    # speed benchmarks of the full SmolVLA shape. 512 px, patch 16, pixel shuffle 4 -> 64 tokens/image.
+    "smolvlm2-500m-shape": TinyVLMSpec(
+        image_size=512,
+        patch_size=16,
+        scale_factor=4,
+        vision_hidden=768,
+        vision_layers=12,
+        vision_heads=12,
+        vision_intermediate=3072,
+        text_hidden=960,
+        text_layers=32,
+        text_heads=15,
+        text_kv_heads=5,
+        text_intermediate=2560,
+        model_vocab_size=49280,
+        with_weights=False,
+    ),
 }
 
 
@@ -118,7 +139,7 @@ def build_config(spec: TinyVLMSpec, vocab_size: int, image_token_id: int, pad_to
 
     vision = SmolVLMVisionConfig(
         hidden_size=spec.vision_hidden,
-        intermediate_size=spec.vision_hidden * 2,
+        intermediate_size=spec.vision_intermediate,
         num_hidden_layers=spec.vision_layers,
         num_attention_heads=spec.vision_heads,
         image_size=spec.image_size,
@@ -144,11 +165,12 @@ def build_config(spec: TinyVLMSpec, vocab_size: int, image_token_id: int, pad_to
     )
 
 
-def build_tiny_vlm(out_dir: str | Path, spec: TinyVLMSpec | str = "tiny") -> Path:
+def build_tiny_vlm(out_dir: str | Path, spec: TinyVLMSpec | str = "tiny", weights: bool = True) -> Path:
     """Write a loadable tiny SmolVLM folder to `out_dir` and return its path.
 
-    The folder holds `config.json`, `model.safetensors` (random weights drawn with `spec.seed`),
-    the processor and tokenizer files, and `retovla_tiny_vlm.json` recording the spec.
+    The folder holds `config.json`, `model.safetensors` (random weights drawn with `spec.seed`; left out
+    when `weights` is False, enough for `load_vlm_weights=False`), the processor and tokenizer files,
+    and `retovla_tiny_vlm.json` recording the spec.
     """
     from transformers import SmolVLMForConditionalGeneration, SmolVLMProcessor
     from transformers.models.smolvlm.image_processing_smolvlm import SmolVLMImageProcessor
@@ -164,18 +186,21 @@ def build_tiny_vlm(out_dir: str | Path, spec: TinyVLMSpec | str = "tiny") -> Pat
     tokenizer = train_tokenizer(spec.vocab_size)
     config = build_config(
         spec,
-        vocab_size=len(tokenizer),
+        vocab_size=spec.model_vocab_size or len(tokenizer),
         image_token_id=tokenizer.convert_tokens_to_ids(IMAGE_TOKENS["image_token"]),
         pad_token_id=tokenizer.pad_token_id,
     )
 
-    generator_state = torch.random.get_rng_state()
-    torch.manual_seed(spec.seed)
-    try:
-        model = SmolVLMForConditionalGeneration(config)
-    finally:
-        torch.random.set_rng_state(generator_state)
-    model.save_pretrained(out)
+    if weights and spec.with_weights:
+        generator_state = torch.random.get_rng_state()
+        torch.manual_seed(spec.seed)
+        try:
+            model = SmolVLMForConditionalGeneration(config)
+        finally:
+            torch.random.set_rng_state(generator_state)
+        model.save_pretrained(out)
+    else:
+        config.save_pretrained(out)
 
     image_processor = SmolVLMImageProcessor(
         do_resize=False,

@@ -35,7 +35,7 @@ def features(image_size: int, cameras: tuple[str, ...]) -> dict:
 def render(target: np.ndarray, hand: np.ndarray, image_size: int, flip: bool = False) -> np.ndarray:
     """HxWx3 uint8: grey table, red target square, blue hand dot; positions in [-1, 1]^2."""
     img = np.full((image_size, image_size, 3), 110, dtype=np.uint8)
-    half = max(2, image_size // 16)
+    half = max(2, image_size // 10)
 
     def pixel(p):
         xy = ((p + 1) / 2 * (image_size - 1)).round().astype(int)
@@ -61,8 +61,13 @@ def make_toy_dataset(
     cameras: tuple[str, ...] = ("top",),
     seed: int = 0,
     repo_id: str = "local/retovla_toy",
+    action_noise: float = 0.05,
 ):
-    """Write the toy task to `root` (must not exist) and return the finalised `LeRobotDataset`."""
+    """Write the toy task to `root` (must not exist) and return the finalised `LeRobotDataset`.
+
+    The recorded action is the expert's; the executed one adds N(0, action_noise) so that the data
+    also covers states off the expert's path (DART-style).
+    """
     from lerobot.datasets import LeRobotDataset
 
     rng = np.random.default_rng(seed)
@@ -82,7 +87,47 @@ def make_toy_dataset(
             frame["action"] = action
             frame["task"] = TASK
             ds.add_frame(frame)
-            hand = hand + action[:2]
+            hand = hand + action[:2] + rng.normal(0.0, action_noise, size=2)
         ds.save_episode()
     ds.finalize()
     return ds
+
+
+def rollout_success(
+    select_action,
+    episodes: int = 20,
+    frames: int = 12,
+    image_size: int = 64,
+    cameras: tuple[str, ...] = ("top",),
+    seed: int = 10_000,
+    tolerance: float = 0.15,
+    progress: bool = True,
+) -> list[bool]:
+    """Closed-loop success of `select_action(obs) -> action (4,)` on fresh toy episodes.
+
+    `obs` is a raw observation dict (HWC uint8 images as CHW float in [0, 1], state, task), as
+    LeRobot's processors expect it. Success: the hand ends within `tolerance` of the target.
+    `seed` must differ from the training seed, so that no start is shared with the training data.
+    """
+    import torch
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(seed)
+    results = []
+    for _ in tqdm(range(episodes), desc="toy rollouts", disable=not progress):
+        target = rng.uniform(-0.8, 0.8, size=2)
+        hand = np.zeros(2)
+        for _ in range(frames):
+            obs = {
+                f"observation.images.{cam}": torch.from_numpy(render(target, hand, image_size, flip=i == 1))
+                .permute(2, 0, 1)
+                .float()
+                / 255.0
+                for i, cam in enumerate(cameras)
+            }
+            obs["observation.state"] = torch.tensor([hand[0], hand[1], 0.0, 0.0], dtype=torch.float32)
+            obs["task"] = TASK
+            action = np.asarray(select_action(obs), dtype=np.float64).reshape(-1)
+            hand = hand + np.clip(action[:2], -0.15, 0.15)
+        results.append(bool(np.linalg.norm(hand - target) < tolerance))
+    return results

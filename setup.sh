@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Creates .venv (Python 3.12) and installs the project with its dev extras. Safe to rerun.
+#   ./setup.sh            # uses $PYTHON, else python3.12 on PATH, else a pyenv 3.12
+set -euo pipefail
+cd "$(dirname "$0")"
+
+find_python() {
+  if [ -n "${PYTHON:-}" ]; then echo "$PYTHON"; return; fi
+  if python3.12 --version >/dev/null 2>&1; then command -v python3.12; return; fi
+  for candidate in "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python3.12; do
+    if [ -x "$candidate" ]; then echo "$candidate"; return; fi
+  done
+  echo "setup.sh: Python 3.12 not found (LeRobot 0.6.1 needs >= 3.12). Install it or set PYTHON=/path/to/python3.12." >&2
+  exit 1
+}
+
+# FFmpeg's shared libraries let torchcodec load; without them LeRobot prints a long traceback on every
+# import before it falls back to PyAV. Debian 12 names; skipped where apt or root is missing.
+if ! ldconfig -p 2>/dev/null | grep -q libavcodec; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "setup.sh: installing FFmpeg shared libraries (apt) for torchcodec"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 >/dev/null \
+      || echo "setup.sh: could not install FFmpeg libraries; video decoding falls back to PyAV" >&2
+  else
+    echo "setup.sh: FFmpeg shared libraries missing; install them (e.g. apt-get install libavcodec59 ...) to silence torchcodec" >&2
+  fi
+fi
+
+PY=$(find_python)
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -e '.[dev]'
+HF_HUB_OFFLINE=1 .venv/bin/retovla tiny-vlm >/dev/null
+echo "setup.sh: ready (.venv, $(.venv/bin/python --version))"

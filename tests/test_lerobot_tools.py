@@ -1,0 +1,50 @@
+"""LeRobot's own tools with the plugin: lerobot-train --policy.type=retovla, then load and predict."""
+
+import json
+
+import pytest
+import torch
+from lerobot.datasets import LeRobotDataset
+from lerobot.policies.factory import make_pre_post_processors
+
+from conftest import IMG
+from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+from retovla.synthetic import make_toy_dataset
+from retovla.training import TINY_POLICY_DEFAULTS, lerobot_train_command, run_lerobot_train
+
+
+@pytest.fixture(scope="module")
+def toy_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "toy"
+    make_toy_dataset(root, episodes=3, frames=8, image_size=IMG, cameras=("top", "side"))
+    return root
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, tmp_path, k):
+    policy = {
+        "type": "retovla",
+        "vlm_model_name": str(tiny_vlm),
+        "resize_imgs_with_padding": [IMG, IMG],
+        "chunk_size": 4,
+        "n_action_steps": 4,
+        "num_register_tokens": k,
+        **TINY_POLICY_DEFAULTS,
+    }
+    args = lerobot_train_command(toy_dataset, tmp_path / "out", policy, steps=3, batch_size=4, log_freq=1)
+    ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
+    log = (tmp_path / "train.log").read_text()
+    assert "step:3" in log, log[-2000:]
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["type"] == "retovla" and config["num_register_tokens"] == k
+
+    policy = RetoVLAPolicy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    frame = LeRobotDataset("local/retovla_toy", root=toy_dataset)[0]
+    obs = {key: value for key, value in frame.items() if key.startswith("observation.")}
+    obs["task"] = frame["task"]
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+    if k:
+        trained = policy.register_gate.item()
+        assert trained != pytest.approx(0.5, abs=1e-7)  # the gate moved during training
