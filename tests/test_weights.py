@@ -31,15 +31,16 @@ def smolvla_dir(tiny_vlm, tmp_path):
     return tmp_path / "smolvla", smol
 
 
-def test_save_load_round_trip(tiny_vlm, tmp_path):
+@pytest.mark.parametrize("layers", ["all", [1]])
+def test_save_load_round_trip(tiny_vlm, tmp_path, layers):
     torch.manual_seed(0)
-    policy = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm), num_register_tokens=4, register_layers="all"))
+    policy = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm), num_register_tokens=4, register_layers=layers))
     with torch.no_grad():
         policy.model.register_injection.gate.logit.fill_(1.3)
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = RetoVLAPolicy.from_pretrained(tmp_path / "ckpt")
     assert isinstance(loaded.config, RetoVLAConfig)
-    assert (loaded.config.num_register_tokens, loaded.config.register_layers) == (4, "all")
+    assert (loaded.config.num_register_tokens, loaded.config.register_layers) == (4, layers)
     assert loaded.new_parameter_names == []
     ref, got = policy.state_dict(), loaded.state_dict()
     assert ref.keys() == got.keys() and all(torch.equal(ref[k], got[k]) for k in ref)

@@ -1,6 +1,6 @@
 """A tiny spatial toy task written as a LeRobotDataset, for tests and the quick demo.
 
-Each episode hides a target (a red square) at a random place in the image; the "hand" starts at
+Each episode shows a target (a red square) at one of 8 places in the image, jittered; the "hand" starts at
 the centre and the expert action moves it toward the target. `observation.state` holds the hand
 only, so where to go must be read from the pixels: a spatial task in miniature. The real offline
 benchmark (Meta-World scripted experts) lives in `retovla.sim`.
@@ -15,6 +15,13 @@ import numpy as np
 STATE_DIM = 4  # hand x, hand y, 0, 0
 ACTION_DIM = 4  # dx, dy, 0, gripper
 TASK = "reach the red square"
+#: Target places: the 8 points of a 3 x 3 grid around the (centre) start, jittered per episode.
+GRID = np.array([(x, y) for x in (-0.6, 0.0, 0.6) for y in (-0.6, 0.0, 0.6) if (x, y) != (0.0, 0.0)])
+JITTER = 0.05
+
+
+def sample_target(rng: np.random.Generator) -> np.ndarray:
+    return GRID[rng.integers(len(GRID))] + rng.uniform(-JITTER, JITTER, size=2)
 
 
 def features(image_size: int, cameras: tuple[str, ...]) -> dict:
@@ -75,7 +82,7 @@ def make_toy_dataset(
         repo_id, fps=10, features=features(image_size, cameras), root=root, use_videos=False, robot_type="toy"
     )
     for _ in range(episodes):
-        target = rng.uniform(-0.8, 0.8, size=2)
+        target = sample_target(rng)
         hand = np.zeros(2)
         for _ in range(frames):
             action = expert_action(target, hand)
@@ -115,7 +122,7 @@ def rollout_success(
     rng = np.random.default_rng(seed)
     results = []
     for _ in tqdm(range(episodes), desc="toy rollouts", disable=not progress):
-        target = rng.uniform(-0.8, 0.8, size=2)
+        target = sample_target(rng)
         hand = np.zeros(2)
         for _ in range(frames):
             obs = {
