@@ -28,6 +28,19 @@ if ! ldconfig -p 2>/dev/null | grep -q libavcodec; then
   fi
 fi
 
+# EGL (Mesa) renders MuJoCo headless (MUJOCO_GL=egl) for the Meta-World benchmark.
+if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "setup.sh: installing EGL/Mesa (apt) for headless MuJoCo rendering"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 >/dev/null \
+      || echo "setup.sh: could not install EGL; Meta-World rendering will fail" >&2
+  else
+    echo "setup.sh: libEGL missing; install libegl1 libegl-mesa0 for headless Meta-World rendering" >&2
+  fi
+fi
+
 PY=$(find_python)
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv

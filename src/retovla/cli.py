@@ -30,6 +30,58 @@ def _demo(args: argparse.Namespace) -> None:
     print(f"report: {report}")
 
 
+def _generate(args: argparse.Namespace) -> None:
+    from .sim.demos import generate_dataset
+    from .sim.metaworld import EnvSettings, suite_tasks
+
+    settings = EnvSettings(
+        cameras=tuple(c.strip() for c in args.cameras.split(",")),
+        image_size=args.image_size,
+        episode_length=args.episode_length,
+    )
+    _, report = generate_dataset(args.out, suite_tasks(args.suite), args.episodes, settings, args.action_noise)
+    for task, r in report.tasks.items():
+        print(f"{task}: kept {r['successes']}/{r['attempts']} expert episodes, {r['frames']} frames")
+    rate = 60 * report.episodes / report.seconds
+    print(f"{report.episodes} episodes in {report.seconds:.0f} s ({rate:.1f}/min) -> {args.out}")
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from .evaluation import (
+        ScriptedExpertPolicy,
+        evaluate,
+        identity_processors,
+        load_checkpoint,
+        results_table,
+        save_results,
+        settings_for_policy,
+    )
+    from .sim.metaworld import EnvSettings, suite_tasks
+
+    if args.checkpoint == "expert":
+        policy, (pre, post) = ScriptedExpertPolicy(), identity_processors()
+        cameras = tuple(c.strip() for c in args.cameras.split(","))
+        settings = EnvSettings(cameras=cameras, image_size=args.image_size, episode_length=args.episode_length)
+    else:
+        policy, pre, post = load_checkpoint(args.checkpoint, args.n_action_steps, args.device)
+        settings = settings_for_policy(policy, args.episode_length)
+    results = evaluate(
+        policy,
+        pre,
+        post,
+        suite_tasks(args.suite),
+        args.episodes,
+        settings,
+        batch_size=args.batch_size,
+        videos_dir=args.videos_dir or str(Path(args.out).parent / "videos"),
+        videos_per_task=args.videos,
+    )
+    results["checkpoint"] = str(args.checkpoint)
+    save_results(results, args.out)
+    print(results_table(results))
+    print(f"{len(results['episodes'])} episodes, {results['episodes_per_minute']:.1f}/min -> {args.out}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -56,12 +108,50 @@ def build_parser() -> argparse.ArgumentParser:
         "them closed-loop on held-out seeds and writes OUT/report.md. Finished phases are reused.",
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--steps", type=int, default=600, help="training steps per policy (default: 600)")
-    p.add_argument("--episodes", type=int, default=24, help="scripted training episodes (default: 24)")
+    p.add_argument("--steps", type=int, default=2000, help="training steps per policy (default: 2000)")
+    p.add_argument("--episodes", type=int, default=40, help="scripted training episodes (default: 40)")
     p.add_argument("--eval-episodes", type=int, default=40, help="held-out rollouts per policy (default: 40)")
     p.add_argument("--seed", type=int, default=0, help="data seed (default: 0)")
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_demo)
+
+    suites = "suite name (spatial, spatial-mini) or comma-separated Meta-World v3 tasks"
+    p = sub.add_parser(
+        "generate",
+        help="record scripted-expert Meta-World demonstrations as a LeRobotDataset",
+        description="Roll out Meta-World's scripted experts from the training seeds (0, 1, ...), keep the "
+        "successful episodes and write them with LeRobot's dataset writer. observation.state is the hand "
+        "position and gripper only; object and goal positions are only in the images.",
+    )
+    p.add_argument("--out", required=True, help="new dataset folder (must not exist)")
+    p.add_argument("--suite", default="spatial", help=f"{suites} (default: spatial)")
+    p.add_argument("--episodes", type=int, default=10, help="successful episodes per task (default: 10)")
+    p.add_argument("--cameras", default="corner2", help="one or two of corner2,topview (default: corner2)")
+    p.add_argument("--image-size", type=int, default=64, help="square image size in pixels (default: 64)")
+    p.add_argument("--episode-length", type=int, default=200, help="step limit per episode (default: 200)")
+    p.add_argument("--action-noise", type=float, default=0.1, help="std of noise on executed actions (default: 0.1)")
+    p.set_defaults(func=_generate)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="closed-loop success of a checkpoint (or the scripted expert) on held-out seeds",
+        description="Runs a LeRobot checkpoint folder on the suite through LeRobot's rollout loop, episode i "
+        "of each task from the held-out seed 1000000 + i, rendering as the dataset generator does (cameras "
+        "and size are read from the checkpoint). Writes per-episode JSON and prints a table.",
+    )
+    p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), or 'expert'")
+    p.add_argument("--suite", default="spatial", help=f"{suites} (default: spatial)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task (default: 10)")
+    p.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (replanning)")
+    p.add_argument("--episode-length", type=int, default=200, help="step limit per episode (default: 200)")
+    p.add_argument("--batch-size", type=int, default=1, help="environments run side by side (default: 1)")
+    p.add_argument("--videos", type=int, default=0, help="episodes per task to save as video (default: 0)")
+    p.add_argument("--videos-dir", default=None, help="where videos go (default: next to --out)")
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--cameras", default="corner2", help="with 'expert': cameras to render (default: corner2)")
+    p.add_argument("--image-size", type=int, default=64, help="with 'expert': image size (default: 64)")
+    p.add_argument("--out", default="eval.json", help="per-episode results JSON (default: eval.json)")
+    p.set_defaults(func=_evaluate)
     return parser
 
 
@@ -70,7 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, RuntimeError, FileNotFoundError) as err:
+    except (ValueError, RuntimeError, FileNotFoundError, FileExistsError) as err:
         print(f"retovla {args.command}: error: {err}", file=sys.stderr)
         raise SystemExit(1) from None
 

@@ -25,9 +25,9 @@ from .training import TINY_POLICY_DEFAULTS, lerobot_train_command, run_lerobot_t
 @dataclass
 class DemoSettings:
     out: Path = Path("runs/demo")
-    steps: int = 600
+    steps: int = 2000
     batch_size: int = 16
-    episodes: int = 24
+    episodes: int = 40
     frames: int = 12
     eval_episodes: int = 40
     image_size: int = 64
@@ -36,7 +36,7 @@ class DemoSettings:
     registers: tuple[int, ...] = (0, 2)
     fresh: bool = False
     policy: dict = field(
-        default_factory=lambda: {"chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 3e-4, "num_steps": 10}
+        default_factory=lambda: {"chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 5e-4, "num_steps": 10}
     )
 
 

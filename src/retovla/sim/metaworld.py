@@ -1,0 +1,160 @@
+"""The offline spatial benchmark on Meta-World v3: suite, seeds, cameras, fast rendering, scripted experts.
+
+Built on LeRobot's own Meta-World env (`lerobot.envs.metaworld.MetaworldEnv`): `FastMetaworldEnv`
+subclasses it to render at a chosen resolution, from one or two cameras, with shadows and
+multisampling off, and to expose the scripted expert. Observations keep LeRobot's layout
+(`pixels` -> `observation.image` for one camera or `observation.images.<camera>` for two, and
+`agent_pos` -> `observation.state`), so datasets recorded here and LeRobot's evaluation agree.
+
+Seeds: training episode i of a task starts from seed `TRAIN_SEED_BASE + i`, evaluation episode i from
+`EVAL_SEED_BASE + i`; the two ranges never meet (at most `EVAL_SEED_BASE` training episodes per task).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+from gymnasium import spaces
+
+TRAIN_SEED_BASE = 0
+EVAL_SEED_BASE = 1_000_000
+
+#: Cameras whose image LeRobot flips (corner2 renders upside down) and the flip that rights it.
+FLIPS: dict[str, tuple[int, ...]] = {"corner2": (0, 1)}
+CAMERAS = ("corner2", "topview")
+
+#: Named task suites. "spatial": tasks whose object and goal placement varies per episode and is
+#: visible in corner2 and topview at 64 px (see docs/benchmark.md for the frames and what decides
+#: success in each task); reach-v3 is left out, its goal is a 1-2 pixel dot at 64 px.
+SUITES: dict[str, tuple[str, ...]] = {
+    "spatial": (
+        "button-press-topdown-v3",
+        "drawer-close-v3",
+        "drawer-open-v3",
+        "push-v3",
+        "door-open-v3",
+        "pick-place-v3",
+    ),
+    "spatial-mini": ("button-press-topdown-v3", "drawer-close-v3", "push-v3"),
+}
+
+
+def suite_tasks(name_or_tasks: str) -> tuple[str, ...]:
+    """A suite name, or a comma-separated list of Meta-World v3 task names."""
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+    if name_or_tasks in SUITES:
+        return SUITES[name_or_tasks]
+    tasks = tuple(t.strip() for t in name_or_tasks.split(",") if t.strip())
+    unknown = [t for t in tasks if t not in TASK_DESCRIPTIONS]
+    if not tasks or unknown:
+        raise ValueError(
+            f"Unknown Meta-World task(s) {unknown or [name_or_tasks]}: give a suite ({', '.join(SUITES)}) "
+            "or v3 task names such as push-v3 (see lerobot/envs/metaworld_config.json)."
+        )
+    return tasks
+
+
+def camera_keys(cameras: tuple[str, ...]) -> list[str]:
+    """Dataset/policy keys of the cameras, as LeRobot's `preprocess_observation` names them."""
+    if len(cameras) == 1:
+        return ["observation.image"]
+    return [f"observation.images.{cam}" for cam in cameras]
+
+
+@dataclass
+class EnvSettings:
+    """How the benchmark renders and runs (recorded in datasets and evaluation results)."""
+
+    cameras: tuple[str, ...] = ("corner2",)
+    image_size: int = 64
+    episode_length: int = 200
+    fast_render: bool = True  # shadows and multisampling off (about 6x faster, same scene)
+    extra: dict = field(default_factory=dict)
+
+
+def _lerobot_env_cls():
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    return MetaworldEnv
+
+
+class FastMetaworldEnv(_lerobot_env_cls()):
+    """LeRobot's `MetaworldEnv` at a chosen size, from one or two cameras, rendering fast."""
+
+    def __init__(
+        self,
+        task: str,
+        cameras: tuple[str, ...] = ("corner2",),
+        image_size: int = 64,
+        episode_length: int = 200,
+        fast_render: bool = True,
+    ):
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if not 1 <= len(cameras) <= 2 or unknown:
+            raise ValueError(f"cameras must be one or two of {CAMERAS}; got {cameras}.")
+        super().__init__(
+            task=task,
+            camera_name=cameras[0],
+            obs_type="pixels_agent_pos",
+            observation_width=image_size,
+            observation_height=image_size,
+        )
+        self.cameras = tuple(cameras)
+        self.image_size = image_size
+        self.fast_render = fast_render
+        self._max_episode_steps = episode_length
+        self.last_raw_obs: np.ndarray | None = None
+        image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+        pixels = image if len(cameras) == 1 else spaces.Dict({c: image for c in cameras})
+        self.observation_space = spaces.Dict(
+            {"pixels": pixels, "agent_pos": spaces.Box(-1000.0, 1000.0, (4,), np.float64)}
+        )
+
+    def _ensure_env(self) -> None:
+        if self._env is not None:
+            return
+        super()._ensure_env()
+        renderer = self._env.mujoco_renderer
+        renderer.width = renderer.height = self.image_size
+        if self.fast_render:
+            self._env.model.vis.quality.shadowsize = 0
+            self._env.model.vis.quality.offsamples = 0
+        import mujoco
+
+        self._camera_ids = {c: mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras}
+
+    def _render_camera(self, camera: str) -> np.ndarray:
+        self._env.mujoco_renderer.camera_id = self._camera_ids[camera]
+        image = self._env.mujoco_renderer.render("rgb_array")
+        if camera in FLIPS:
+            image = np.flip(image, FLIPS[camera])
+        return np.ascontiguousarray(image)
+
+    def render(self) -> np.ndarray:
+        self._ensure_env()
+        return self._render_camera(self.cameras[0])
+
+    def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
+        self.last_raw_obs = raw_obs
+        images = {c: self._render_camera(c) for c in self.cameras}
+        pixels = images[self.cameras[0]] if len(self.cameras) == 1 else images
+        return {"pixels": pixels, "agent_pos": np.asarray(raw_obs[:4], dtype=np.float64)}
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action (4,) for the current state (it reads object positions)."""
+        return np.clip(self.expert_policy.get_action(self.last_raw_obs), -1.0, 1.0).astype(np.float32)
+
+
+def make_env(task: str, settings: EnvSettings) -> FastMetaworldEnv:
+    return FastMetaworldEnv(
+        task,
+        cameras=tuple(settings.cameras),
+        image_size=settings.image_size,
+        episode_length=settings.episode_length,
+        fast_render=settings.fast_render,
+    )
