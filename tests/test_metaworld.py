@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import torch
-from conftest import IMG
 from lerobot.datasets import LeRobotDataset
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
+from conftest import IMG
 from retovla.evaluation import (
     ScriptedExpertPolicy,
     evaluate,
@@ -96,7 +96,8 @@ def test_trained_checkpoint_evaluates_without_renaming(dataset, tiny_vlm, tmp_pa
         "n_action_steps": 5,
         **TINY_POLICY_DEFAULTS,
     }
-    args = lerobot_train_command(root, tmp_path / "out", policy, repo_id="local/retovla_metaworld", steps=2, batch_size=2)
+    repo = "local/retovla_metaworld"
+    args = lerobot_train_command(root, tmp_path / "out", policy, repo_id=repo, steps=2, batch_size=2)
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
     policy, pre, post = load_checkpoint(ckpt, n_action_steps=2)
     assert policy.config.n_action_steps == 2
