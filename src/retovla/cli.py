@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_demo)
 
-    suites = "suite name (spatial, spatial-mini) or comma-separated Meta-World v3 tasks"
+    suites = "suite name (spatial, spatial-96, spatial-mini) or comma-separated Meta-World v3 tasks"
     p = sub.add_parser(
         "generate",
         help="record scripted-expert Meta-World demonstrations as a LeRobotDataset",

@@ -27,19 +27,22 @@ EVAL_SEED_BASE = 1_000_000
 FLIPS: dict[str, tuple[int, ...]] = {"corner2": (0, 1)}
 CAMERAS = ("corner2", "topview")
 
-#: Named task suites. "spatial": tasks whose object and goal placement varies per episode and is
-#: visible in corner2 and topview at 64 px (see docs/benchmark.md for the frames and what decides
-#: success in each task); reach-v3 is left out, its goal is a 1-2 pixel dot at 64 px.
+#: Named task suites (frames and what decides success in each task: docs/benchmark.md).
+#: "spatial": object placement varies per episode and the object that decides success is plainly
+#: visible in corner2 and topview at 64 px. "spatial-96" adds tasks whose goal is a marker of 1 px at
+#: 64 px and 2-3 px at 96 px (push, pick-place, reach): use them at 96 px or more.
 SUITES: dict[str, tuple[str, ...]] = {
-    "spatial": (
+    "spatial": ("button-press-topdown-v3", "drawer-close-v3", "drawer-open-v3", "door-open-v3"),
+    "spatial-96": (
         "button-press-topdown-v3",
         "drawer-close-v3",
         "drawer-open-v3",
-        "push-v3",
         "door-open-v3",
+        "push-v3",
         "pick-place-v3",
+        "reach-v3",
     ),
-    "spatial-mini": ("button-press-topdown-v3", "drawer-close-v3", "push-v3"),
+    "spatial-mini": ("button-press-topdown-v3", "drawer-close-v3"),
 }
 
 
