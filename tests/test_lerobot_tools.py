@@ -48,3 +48,36 @@ def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, t
     if k:
         trained = policy.register_gate.item()
         assert trained != pytest.approx(0.5, abs=1e-7)  # the gate moved during training
+
+
+def test_lerobot_train_starts_retovla_from_a_smolvla_checkpoint(toy_dataset, tiny_vlm, tmp_path):
+    """`--policy.type=retovla --policy.pretrained_path=<SmolVLA checkpoint>`: SmolVLA weights in, registers new."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from safetensors.torch import load_file
+
+    common = {
+        "vlm_model_name": str(tiny_vlm),
+        "resize_imgs_with_padding": [IMG, IMG],
+        "chunk_size": 4,
+        "n_action_steps": 4,
+        **TINY_POLICY_DEFAULTS,
+    }
+    base_args = lerobot_train_command(
+        toy_dataset, tmp_path / "base", {"type": "smolvla", **common}, steps=1, batch_size=2
+    )
+    base = run_lerobot_train(base_args, log_file=tmp_path / "base.log")
+    assert json.loads((base / "config.json").read_text())["type"] == "smolvla"
+    assert isinstance(SmolVLAPolicy.from_pretrained(base).config, SmolVLAConfig)
+
+    policy = {"type": "retovla", "pretrained_path": str(base), "optimizer_lr": 1e-12, **common}
+    args = lerobot_train_command(toy_dataset, tmp_path / "reto", policy, steps=1, batch_size=2, log_freq=1)
+    ckpt = run_lerobot_train(args, log_file=tmp_path / "reto.log")
+    log = (tmp_path / "reto.log").read_text()
+    assert "new register parameters" in log and "model.spatial_aggregator.registers" in log
+    before, after = load_file(base / "model.safetensors"), load_file(ckpt / "model.safetensors")
+    assert set(after) - set(before) == {
+        k for k in after if k.startswith(("model.spatial_aggregator.", "model.register_injection."))
+    }
+    for key in before:  # lr 1e-12: every SmolVLA weight came through (a fresh init would differ by ~1e-2)
+        assert torch.allclose(before[key], after[key], atol=1e-8), key

@@ -118,3 +118,27 @@ def test_bad_inputs_are_clear_errors(tmp_path, dataset):
         generate_dataset(root, (TASK,), 1, SMALL, progress=False)
     with pytest.raises(FileNotFoundError, match="not a policy checkpoint folder"):
         load_checkpoint(tmp_path)
+
+
+def test_cli_evaluates_a_checkpoint_in_a_fresh_process_with_video(dataset, tiny_vlm, tmp_path):
+    """`retovla evaluate` finds the plugin policy type on its own (as lerobot-eval does) and saves videos."""
+    import json
+    import subprocess
+    import sys
+
+    root, _ = dataset
+    policy = {"type": "retovla", "vlm_model_name": str(tiny_vlm), "resize_imgs_with_padding": [IMG, IMG]}
+    policy.update(chunk_size=5, n_action_steps=5, **TINY_POLICY_DEFAULTS)
+    args = lerobot_train_command(
+        root, tmp_path / "out", policy, repo_id="local/retovla_metaworld", steps=1, batch_size=2
+    )
+    ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
+    out = tmp_path / "eval" / "eval.json"
+    cmd = [sys.executable, "-m", "retovla.cli", "evaluate", str(ckpt), "--suite", TASK, "--episodes", "1"]
+    cmd += ["--episode-length", "10", "--videos", "1", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"| {TASK} | 0/1" in done.stdout or f"| {TASK} | 1/1" in done.stdout
+    results = json.loads(out.read_text())
+    assert results["checkpoint"] == str(ckpt) and len(results["episodes"]) == 1
+    assert list((tmp_path / "eval" / "videos" / TASK).glob("*.mp4"))

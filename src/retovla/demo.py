@@ -94,6 +94,7 @@ def _evaluate(settings: DemoSettings, ckpt: Path) -> list[bool]:
             return post(policy.select_action(pre(obs)))[0].numpy()
 
     results = []
+    torch.manual_seed(settings.eval_seed)  # the flow-matching noise: a rerun gives the same rollouts
     rng_seeds = range(settings.eval_seed, settings.eval_seed + settings.eval_episodes)
     for seed in rng_seeds:  # one episode per seed; reset the action queue between episodes
         policy.reset()

@@ -100,7 +100,9 @@ def load_checkpoint(checkpoint: str | Path, n_action_steps: int | None = None, d
     """(policy, preprocessor, postprocessor) of a LeRobot checkpoint folder, any policy type."""
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.import_utils import register_third_party_plugins
 
+    register_third_party_plugins()  # as lerobot-eval does: plugin policy types (retovla) register themselves
     checkpoint = Path(checkpoint)
     if not (checkpoint / "config.json").is_file():
         raise FileNotFoundError(
@@ -147,8 +149,13 @@ def evaluate(
     batch_size: int = 1,
     videos_dir: str | Path | None = None,
     videos_per_task: int = 0,
+    seed: int = EVAL_SEED_BASE,
 ) -> dict:
-    """Run `episodes` held-out episodes per task; return {"episodes": [...], "tasks": {...}, ...}."""
+    """Run `episodes` held-out episodes per task; return {"episodes": [...], "tasks": {...}, ...}.
+
+    The policy's sampling noise is seeded with `seed` at the start of every task, so a rerun gives
+    the same episodes.
+    """
     import gymnasium as gym
     from lerobot.scripts.lerobot_eval import eval_policy
 
@@ -159,6 +166,7 @@ def evaluate(
         if isinstance(policy, ScriptedExpertPolicy):
             policy.envs = list(vec.envs)
         out_dir = None if videos_dir is None else Path(videos_dir) / task
+        torch.manual_seed(seed)
         with torch.no_grad():
             result = eval_policy(
                 env=vec,
