@@ -153,3 +153,10 @@ def test_gate_state_reported(tiny_vlm):
     policy = make_policy(tiny_vlm, gate_init=-2.0)
     assert policy.register_gate.item() == pytest.approx(0.1192, abs=1e-4)
     assert make_policy(tiny_vlm, num_register_tokens=0).register_gate is None
+
+
+def test_loss_dict_reports_the_gate_for_training_logs(tiny_vlm):
+    _, info = make_policy(tiny_vlm, gate_init=1.0).forward(make_batch())
+    assert info["register_gate"] == pytest.approx(0.7311, abs=1e-4)
+    _, info = make_policy(tiny_vlm, num_register_tokens=0).forward(make_batch())
+    assert "register_gate" not in info

@@ -151,6 +151,14 @@ class RetoVLAPolicy(SmolVLAPolicy):
         self.model = RetoVLAFlowMatching(config, rtc_processor=self.rtc_processor)
         self.reset()
 
+    def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
+        """SmolVLA's training forward; with registers, the loss dict also reports sigmoid(g) as
+        `register_gate`, so lerobot-train logs the gate over training."""
+        loss, loss_dict = super().forward(batch, noise=noise, time=time, reduction=reduction)
+        if self.model.register_injection is not None:
+            loss_dict["register_gate"] = self.register_gate.item()
+        return loss, loss_dict
+
     @property
     def register_gate(self) -> Tensor | None:
         """sigmoid(g), the registers' current weight (None for K = 0)."""

@@ -82,6 +82,32 @@ def _evaluate(args: argparse.Namespace) -> None:
     print(f"{len(results['episodes'])} episodes, {results['episodes_per_minute']:.1f}/min -> {args.out}")
 
 
+def _run(args: argparse.Namespace) -> None:
+    from .experiment import preset, run_experiment
+
+    overrides = {
+        name: value
+        for name, value in {
+            "steps": args.steps,
+            "episodes_per_task": args.episodes,
+            "eval_episodes": args.eval_episodes,
+            "suite": args.suite,
+            "device": args.device,
+            "gpus": args.gpus,
+        }.items()
+        if value is not None
+    }
+    if args.seeds is not None:
+        overrides["seeds"] = tuple(range(args.seeds))
+    if args.cameras is not None:
+        overrides["cameras"] = tuple(c.strip() for c in args.cameras.split(","))
+    settings = preset(args.preset, **overrides)
+    command = "retovla run " + " ".join(sys.argv[2:]) if len(sys.argv) > 1 else "retovla run"
+    report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
+    print(report.read_text())
+    print(f"report: {report}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -102,8 +128,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_tiny_vlm)
 
     p = sub.add_parser(
+        "run",
+        help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on the Meta-World suite, evaluate, report",
+        description="Builds the tiny VLM and the scripted-expert demonstrations, trains both policies with "
+        "lerobot-train (same data, seeds, steps), evaluates them closed-loop on held-out seeds and writes "
+        "OUT/report/report.md with the per-task table (Wilson intervals, paired McNemar tests) and plots. "
+        "Finished phases are reused; an interrupted training resumes from its last checkpoint.",
+    )
+    p.add_argument(
+        "--preset",
+        default="default",
+        help="default (about 15 min on 2 CPU cores), stats (3 seeds, "
+        "50 held-out episodes per task), minimal (seconds, for tests)",
+    )
+    p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
+    p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per policy")
+    p.add_argument("--episodes", type=int, default=None, help="scripted demonstrations per task")
+    p.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes per task and policy")
+    p.add_argument("--suite", default=None, help="suite or comma-separated tasks (default: spatial)")
+    p.add_argument("--cameras", default=None, help="corner2 and/or topview (default: corner2)")
+    p.add_argument("--device", default=None, help="cpu (default) or cuda")
+    p.add_argument("--gpus", type=int, default=None, help="> 1: multi-GPU training through accelerate launch")
+    p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser(
         "demo",
-        help="quick main job: train SmolVLA (K=0) and RetoVLA (K=2) on the toy spatial task and compare",
+        help="quick toy comparison: SmolVLA (K=0) vs RetoVLA (K=2) on a synthetic spatial task",
         description="Builds the tiny VLM and a toy dataset, trains both policies with lerobot-train, evaluates "
         "them closed-loop on held-out seeds and writes OUT/report.md. Finished phases are reused.",
     )

@@ -150,6 +150,7 @@ def evaluate(
     videos_dir: str | Path | None = None,
     videos_per_task: int = 0,
     seed: int = EVAL_SEED_BASE,
+    progress: str | None = None,
 ) -> dict:
     """Run `episodes` held-out episodes per task; return {"episodes": [...], "tasks": {...}, ...}.
 
@@ -158,10 +159,11 @@ def evaluate(
     """
     import gymnasium as gym
     from lerobot.scripts.lerobot_eval import eval_policy
+    from tqdm import tqdm
 
     settings = settings or EnvSettings()
     records, started = [], time.perf_counter()
-    for task in tasks:
+    for task in tqdm(tasks, desc=progress, unit="task", disable=progress is None):
         vec = gym.vector.SyncVectorEnv([lambda t=task: make_env(t, settings) for _ in range(batch_size)])
         if isinstance(policy, ScriptedExpertPolicy):
             policy.envs = list(vec.envs)

@@ -104,6 +104,11 @@ def generate_dataset(
                 bar.update(1)
             seed += 1
         env.close()
+        if not kept:
+            raise RuntimeError(
+                f"The scripted expert solved none of {attempts} episodes of {task} within "
+                f"{settings.episode_length} steps; raise the episode length (the experts need 50-100 steps)."
+            )
         report[task] = {"seeds": kept, "attempts": attempts, "successes": len(kept), "frames": frames}
     bar.close()
     ds.finalize()

@@ -1,0 +1,285 @@
+"""The main job's report: the paper's table (with intervals and paired tests), plots, config, commands."""
+
+from __future__ import annotations
+
+import json
+import platform
+import re
+from collections import defaultdict
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .stats import mcnemar_exact, wilson_interval
+
+NAMES = {0: "SmolVLA"}
+ALPHA = 0.05
+
+
+def policy_name(k: int) -> str:
+    return NAMES.get(k, f"RetoVLA (K={k})")
+
+
+# ----------------------------------------------------------------------------------------- curves
+def training_curves(record: dict) -> dict[str, dict[int, float]]:
+    """{"loss": {step: value}, "register_gate": {...}} from lerobot-train logs (resumed logs override)."""
+    curves: dict[str, dict[int, float]] = defaultdict(dict)
+    freq = record["log_freq"]
+    for log in record["logs"]:
+        match = re.search(r"resume(\d+)", Path(log).name)
+        start = int(match.group(1)) if match else 0
+        lines = re.findall(r" step:\S+ smpl:.*", Path(log).read_text(errors="ignore"))
+        for i, line in enumerate(lines):
+            step = start + (i + 1) * freq
+            for name in ("loss", "register_gate"):
+                found = re.search(rf" {name}:([-0-9.e]+)", line)
+                if found:
+                    curves[name][step] = float(found.group(1))
+    return dict(curves)
+
+
+# ------------------------------------------------------------------------------------------ table
+def compare(runs: list[dict], tasks: list[str], base_k: int, k: int) -> dict:
+    """Per-task and overall success of K=base_k vs K=k, pooled over seeds, paired by (seed, task, eval seed)."""
+
+    def outcomes(kk, task=None):
+        out = {}
+        for run in runs:
+            if run["k"] != kk:
+                continue
+            for ep in run["eval"]["episodes"]:
+                if task is None or ep["task"] == task:
+                    out[(run["seed"], ep["task"], ep["seed"])] = ep["success"]
+        return out
+
+    rows = {}
+    for task in [*tasks, None]:
+        a, b = outcomes(base_k, task), outcomes(k, task)
+        keys = sorted(set(a) & set(b))
+        first, second = [a[x] for x in keys], [b[x] for x in keys]
+        row = {"n": len(keys), "base": sum(first), "new": sum(second)}
+        row["base_rate"], row["new_rate"] = row["base"] / max(1, row["n"]), row["new"] / max(1, row["n"])
+        row["base_ci"], row["new_ci"] = wilson_interval(row["base"], row["n"]), wilson_interval(row["new"], row["n"])
+        row["mcnemar"] = mcnemar_exact(first, second)
+        rows[task or "overall"] = row
+    per_seed = {}
+    for seed in sorted({r["seed"] for r in runs}):
+        rates = {}
+        for kk in (base_k, k):
+            run = next(r for r in runs if r["seed"] == seed and r["k"] == kk)
+            rates[kk] = float(np.mean([t["rate"] for t in run["eval"]["tasks"].values()]))
+        per_seed[seed] = rates
+    return {"rows": rows, "per_seed": per_seed}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}%"
+
+
+def table_markdown(cmp: dict, tasks: list[str], k: int) -> list[str]:
+    name = policy_name(k)
+    lines = [
+        f"| Task | SmolVLA (SR) [95% CI] | {name} (SR) [95% CI] | Change (Δ) | McNemar p |",
+        "|---|---|---|---|---|",
+    ]
+    for task in tasks:
+        r = cmp["rows"][task]
+        lines.append(
+            f"| {task} | {_pct(r['base_rate'])} [{_pct(r['base_ci'][0])}, {_pct(r['base_ci'][1])}] "
+            f"| {_pct(r['new_rate'])} [{_pct(r['new_ci'][0])}, {_pct(r['new_ci'][1])}] "
+            f"| {100 * (r['new_rate'] - r['base_rate']):+.1f}%p | {r['mcnemar']['pvalue']:.3f} |"
+        )
+    base = [cmp["rows"][t]["base_rate"] for t in tasks]
+    new = [cmp["rows"][t]["new_rate"] for t in tasks]
+    overall = cmp["rows"]["overall"]
+    lines.append(
+        f"| **MSR** (mean ± std over tasks) | {_pct(np.mean(base))} ± {100 * np.std(base):.1f} "
+        f"| {_pct(np.mean(new))} ± {100 * np.std(new):.1f} | {100 * (np.mean(new) - np.mean(base)):+.1f}%p "
+        f"| {overall['mcnemar']['pvalue']:.3f} (all episodes) |"
+    )
+    return lines
+
+
+# ------------------------------------------------------------------------------------------ plots
+def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    drawn = False
+    for run in runs:
+        curve = training_curves(run["train"]).get(name, {})
+        if curve:
+            steps = sorted(curve)
+            ax.plot(steps, [curve[s] for s in steps], label=f"{policy_name(run['k'])}, seed {run['seed']}")
+            drawn = True
+    if not drawn:
+        plt.close(fig)
+        return False
+    ax.set_xlabel("training step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def plot_success(cmp: dict, tasks: list[str], k: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [*tasks, "overall"]
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.8))
+    for offset, (rate, ci, name) in enumerate(
+        [("base_rate", "base_ci", "SmolVLA"), ("new_rate", "new_ci", policy_name(k))]
+    ):
+        rates = np.array([cmp["rows"][t][rate] for t in labels])
+        low = np.array([cmp["rows"][t][ci][0] for t in labels])
+        high = np.array([cmp["rows"][t][ci][1] for t in labels])
+        ax.bar(x + (offset - 0.5) * 0.38, 100 * rates, 0.38, label=name)
+        ax.errorbar(
+            x + (offset - 0.5) * 0.38,
+            100 * rates,
+            yerr=100 * np.array([rates - low, high - rates]),
+            fmt="none",
+            ecolor="black",
+            capsize=3,
+            lw=1,
+        )
+    ax.set_xticks(x, [t.replace("-v3", "") for t in labels], rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title("Closed-loop success on held-out seeds (95% Wilson intervals)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------- report
+PAPER_SCALE = """\
+## Distance to the paper's scale
+
+| | this run | the paper |
+|---|---|---|
+| VLM | tiny random SmolVLM (offline), trained whole | SmolVLM2-500M, 16 layers, from `lerobot/smolvla_base` |
+| policy size | ~0.5M parameters | 450M (SmolVLA) + 4.3M registers (K=2, last layer) |
+| data | {episodes} scripted Meta-World episodes, {size} px | LIBERO demonstrations, 512 px (padded) |
+| training | {steps} steps, batch {batch} | 100k steps, batch 64 |
+| evaluation | {eval} held-out episodes per task, {seeds} seed(s) | 50 trials per task |
+
+The same comparison at the paper's scale, on a GPU machine with hub access (one line per policy; the
+baseline is `--policy.num_register_tokens=0`; add `accelerate launch --multi_gpu --num_processes=N` in
+front of `lerobot-train` for several GPUs):
+
+```bash
+lerobot-train --policy.type=retovla --policy.pretrained_path=lerobot/smolvla_base \\
+  --policy.num_register_tokens=2 --policy.register_layers=last --policy.push_to_hub=false \\
+  --dataset.repo_id=<a LIBERO LeRobotDataset> --batch_size=64 --steps=100000 \\
+  --policy.device=cuda --output_dir=outputs/retovla_k2
+lerobot-eval --policy.path=outputs/retovla_k2/checkpoints/last/pretrained_model \\
+  --env.type=libero --env.task=libero_spatial --eval.n_episodes=50 --policy.device=cuda
+```
+
+This project's own job on a GPU: `retovla run --preset stats --device cuda` (add `--gpus N` for
+accelerate's multi-GPU launch).
+"""
+
+
+def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
+    from .sim.metaworld import suite_tasks
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tasks = list(suite_tasks(s.suite))
+    base_k, others = 0, [k for k in s.registers if k != 0]
+    lines = [
+        "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
+        "",
+        f"Suite `{s.suite}` ({', '.join(tasks)}); cameras {', '.join(s.cameras)} at {s.image_size} px; "
+        f"{s.episodes_per_task} scripted demonstrations per task; {s.steps} training steps, batch {s.batch_size}; "
+        f"{s.eval_episodes} held-out episodes per task (seeds 1,000,000 + i, shared by both policies); "
+        f"training seed(s) {', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every "
+        f"{s.n_action_steps} actions.",
+        f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Wall time of this invocation: "
+        f"{wall_s / 60:.1f} min (finished phases are reused, so a rerun is faster than the first run).",
+        "",
+        "What trains: the whole model, VLM included, identically for both policies. SmolVLA freezes the VLM "
+        "by default (`train_expert_only`, `freeze_vision_encoder`), which suits a pretrained backbone; here "
+        "the VLM is a tiny random one, and a frozen random VLM would give the expert random features: the "
+        "comparison would then measure nothing about spatial context.",
+        "",
+    ]
+    summary: dict = {"settings": asdict(s), "wall_s": wall_s, "comparisons": {}}
+    for k in others:
+        cmp = compare(runs, tasks, base_k, k)
+        summary["comparisons"][str(k)] = cmp
+        lines += [f"## Success rates: SmolVLA vs {policy_name(k)}", "", *table_markdown(cmp, tasks, k), ""]
+        overall = cmp["rows"]["overall"]
+        p = overall["mcnemar"]["pvalue"]
+        verdict = "is" if p < ALPHA else "is not"
+        delta = overall["new_rate"] - overall["base_rate"]
+        lines.append(
+            f"Over all {overall['n']} paired episodes the difference is {100 * delta:+.1f}%p "
+            f"(exact McNemar test on the episodes one policy solved and the other did not: "
+            f"{overall['mcnemar']['only_first']} vs {overall['mcnemar']['only_second']}, p = {p:.3f}); it {verdict} "
+            f"significant at {ALPHA}. For scale: the paper's LIBERO deltas of 0.0-1.0%p at 50 trials per task "
+            "are well within such noise, and so is any per-task difference here whose p is large."
+        )
+        if len(cmp["per_seed"]) > 1:
+            base = [v[base_k] for v in cmp["per_seed"].values()]
+            new = [v[k] for v in cmp["per_seed"].values()]
+            spread = [f"{_pct(np.mean(x))} ± {100 * np.std(x, ddof=1):.1f}" for x in (base, new)]
+            lines.append(
+                f"Over {len(base)} training seeds, mean success over tasks: SmolVLA {spread[0]}, "
+                f"{policy_name(k)} {spread[1]} (std over seeds)."
+            )
+        plot_success(cmp, tasks, k, folder / f"success_k{k}.png")
+        lines += ["", f"![success per task](success_k{k}.png)", ""]
+    if plot_curves(runs, folder / "loss.png", "loss", "flow-matching loss", "Training loss (lerobot-train log)"):
+        lines += ["## Training", "", "![training loss](loss.png)", ""]
+    if plot_curves(runs, folder / "gate.png", "register_gate", "sigmoid(g)", "Register gate over training"):
+        gates = [training_curves(r["train"]).get("register_gate", {}) for r in runs if r["k"]]
+        final = [g[max(g)] for g in gates if g]
+        lines += [
+            "![register gate](gate.png)",
+            "",
+            f"Final sigmoid(g): {', '.join(f'{x:.3f}' for x in final)} (initial {1 / (1 + np.exp(-0.0)):.3f}).",
+            "",
+        ]
+    n_demo = s.episodes_per_task * len(tasks)
+    lines.append(
+        PAPER_SCALE.format(
+            episodes=n_demo,
+            size=s.image_size,
+            steps=s.steps,
+            batch=s.batch_size,
+            eval=s.eval_episodes,
+            seeds=len(s.seeds),
+        )
+    )
+    commands = [f"# {command}" if command else "# (called from Python)", f"# data: {data}"]
+    for run in runs:
+        commands.append("python " + " ".join(run["train"]["command"]))
+    (folder / "commands.txt").write_text("\n".join(commands) + "\n")
+    (folder / "config.json").write_text(json.dumps(asdict(s), indent=2, default=str))
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    lines += [
+        "## Exact configuration",
+        "",
+        f"Command: `{command or 'run_experiment(...)'}`; settings in "
+        "[config.json](config.json), every lerobot-train command line in [commands.txt](commands.txt), "
+        "per-episode results under `../eval/`.",
+        "",
+    ]
+    report = folder / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    return report

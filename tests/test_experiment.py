@@ -1,0 +1,104 @@
+"""The main job at a minimal budget: every phase, the report's contents, caching and resume; and its statistics."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from retovla.experiment import preset, run_experiment, train
+from retovla.report import compare, training_curves
+from retovla.stats import mcnemar_exact
+
+
+def test_mcnemar_exact():
+    first = [True] * 10 + [False] * 10
+    second = [True] * 10 + [True] * 8 + [False] * 2  # 8 discordant pairs, all for the second policy
+    result = mcnemar_exact(first, second)
+    assert (result["only_first"], result["only_second"]) == (0, 8)
+    assert result["pvalue"] == pytest.approx(2 / 2**8)  # exact two-sided binomial
+    assert mcnemar_exact(first, first)["pvalue"] == 1.0
+    with pytest.raises(ValueError, match="equal lengths"):
+        mcnemar_exact([True], [True, False])
+
+
+def test_compare_pairs_by_seed_and_pools_over_training_seeds():
+    def run(seed, k, wins):
+        episodes = [{"task": "t", "seed": 100 + i, "success": w} for i, w in enumerate(wins)]
+        rate = sum(wins) / len(wins)
+        return {"seed": seed, "k": k, "eval": {"episodes": episodes, "tasks": {"t": {"rate": rate}}}}
+
+    runs = [run(0, 0, [1, 0, 0, 0]), run(0, 2, [1, 1, 1, 0]), run(1, 0, [0, 0, 0, 0]), run(1, 2, [0, 1, 0, 0])]
+    cmp = compare(runs, ["t"], 0, 2)
+    row = cmp["rows"]["t"]
+    assert (row["n"], row["base"], row["new"]) == (8, 1, 4)
+    assert (row["mcnemar"]["only_first"], row["mcnemar"]["only_second"]) == (0, 3)
+    assert cmp["per_seed"] == {0: {0: 0.25, 2: 0.75}, 1: {0: 0.0, 2: 0.25}}
+
+
+@pytest.fixture(scope="module")
+def minimal_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("main")
+    settings = preset("minimal")
+    report = run_experiment(settings, out, command="retovla run --preset minimal")
+    return settings, out, report
+
+
+def test_main_job_report_contents(minimal_run):
+    settings, out, report = minimal_run
+    text = report.read_text()
+    for needed in (
+        "| Task | SmolVLA (SR) [95% CI] | RetoVLA (K=2) (SR) [95% CI] | Change (Δ) | McNemar p |",
+        "| button-press-topdown-v3 |",
+        "**MSR** (mean ± std over tasks)",
+        "exact McNemar test",
+        "LIBERO deltas of 0.0-1.0%p",
+        "What trains: the whole model",
+        "## Distance to the paper's scale",
+        "--policy.pretrained_path=lerobot/smolvla_base",
+        "retovla run --preset minimal",
+    ):
+        assert needed in text, needed
+    folder = report.parent
+    for png in ("loss.png", "gate.png", "success_k2.png"):
+        assert (folder / png).stat().st_size > 5000, png
+    assert json.loads((folder / "config.json").read_text())["steps"] == settings.steps
+    commands = (folder / "commands.txt").read_text()
+    assert commands.count("lerobot.scripts.lerobot_train") == 2 and "--policy.num_register_tokens=2" in commands
+    for k in (0, 2):
+        results = json.loads((out / "eval" / "seed0" / f"k{k}.json").read_text())
+        assert [e["seed"] for e in results["episodes"]] == [1_000_000, 1_000_001]
+
+
+def test_gate_curve_is_logged(minimal_run):
+    _, out, _ = minimal_run
+    record = json.loads((out / "train" / "seed0" / "k2" / "done.json").read_text())
+    curves = training_curves(record)
+    assert sorted(curves["loss"]) and sorted(curves["register_gate"]) == sorted(curves["loss"])
+    assert all(0 < g < 1 for g in curves["register_gate"].values())
+    base = training_curves(json.loads((out / "train" / "seed0" / "k0" / "done.json").read_text()))
+    assert "register_gate" not in base
+
+
+def test_rerun_reuses_every_finished_phase(minimal_run):
+    settings, out, _ = minimal_run
+    before = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
+    evals = {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("*.json")}
+    run_experiment(settings, out)
+    assert before and {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")} == before
+    assert {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("*.json")} == evals
+
+
+def test_interrupted_training_resumes_from_its_last_checkpoint(minimal_run, tiny_vlm):
+    """A run without its done marker (as after a kill) continues with lerobot-train --resume from the checkpoint."""
+    settings, out, _ = minimal_run
+    from retovla.experiment import build_data
+
+    data = build_data(settings, out)
+    run = out / "train" / "seed0" / "k2"
+    first = json.loads((run / "done.json").read_text())
+    (run / "done.json").unlink()  # what a kill after the last checkpoint leaves behind
+    record = train(settings, data, tiny_vlm, 0, 2, out)
+    assert record["command"] == first["command"]
+    assert any("resume" in log for log in record["logs"])
+    resumed = Path(next(log for log in record["logs"] if "resume" in log))
+    assert "resume=True" in resumed.read_text().replace("'resume': True", "resume=True")
