@@ -56,6 +56,16 @@ def policy_fields(vlm: Path, cameras: int = 1, **overrides) -> dict:
     return fields
 
 
+def train_policy(vlm: Path, chunk: int = 4, **overrides) -> dict:
+    """`--policy.*` fields for a tiny lerobot-train run (whole model trained, CPU, no hub)."""
+    from retovla.training import TINY_POLICY_DEFAULTS
+
+    fields = {"type": "retovla", "vlm_model_name": str(vlm), "resize_imgs_with_padding": [IMG, IMG]}
+    fields.update(chunk_size=chunk, n_action_steps=chunk, **TINY_POLICY_DEFAULTS)
+    fields.update(overrides)
+    return fields
+
+
 def make_batch(batch_size: int = 2, cameras: int = 1, seed: int = 0, with_action: bool = True) -> dict:
     """A preprocessed batch (normalised, tokenised), as the policy sees it after its preprocessor."""
     g = torch.Generator().manual_seed(seed)

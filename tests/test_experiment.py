@@ -55,6 +55,7 @@ def test_main_job_report_contents(minimal_run):
         "What trains: the whole model",
         "## Distance to the paper's scale",
         "--policy.pretrained_path=lerobot/smolvla_base",
+        "sigmoid(g) at the saved checkpoints",
         "retovla run --preset minimal",
     ):
         assert needed in text, needed

@@ -7,10 +7,10 @@ import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
-from conftest import IMG
+from conftest import IMG, train_policy
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.synthetic import make_toy_dataset
-from retovla.training import TINY_POLICY_DEFAULTS, lerobot_train_command, run_lerobot_train
+from retovla.training import lerobot_train_command, run_lerobot_train
 
 
 @pytest.fixture(scope="module")
@@ -22,15 +22,7 @@ def toy_dataset(tmp_path_factory):
 
 @pytest.mark.parametrize("k", [0, 2])
 def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, tmp_path, k):
-    policy = {
-        "type": "retovla",
-        "vlm_model_name": str(tiny_vlm),
-        "resize_imgs_with_padding": [IMG, IMG],
-        "chunk_size": 4,
-        "n_action_steps": 4,
-        "num_register_tokens": k,
-        **TINY_POLICY_DEFAULTS,
-    }
+    policy = train_policy(tiny_vlm, num_register_tokens=k)
     args = lerobot_train_command(toy_dataset, tmp_path / "out", policy, steps=3, batch_size=4, log_freq=1)
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
     log = (tmp_path / "train.log").read_text()
@@ -56,21 +48,13 @@ def test_lerobot_train_starts_retovla_from_a_smolvla_checkpoint(toy_dataset, tin
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from safetensors.torch import load_file
 
-    common = {
-        "vlm_model_name": str(tiny_vlm),
-        "resize_imgs_with_padding": [IMG, IMG],
-        "chunk_size": 4,
-        "n_action_steps": 4,
-        **TINY_POLICY_DEFAULTS,
-    }
-    base_args = lerobot_train_command(
-        toy_dataset, tmp_path / "base", {"type": "smolvla", **common}, steps=1, batch_size=2
-    )
+    base_policy = train_policy(tiny_vlm, type="smolvla")
+    base_args = lerobot_train_command(toy_dataset, tmp_path / "base", base_policy, steps=1, batch_size=2)
     base = run_lerobot_train(base_args, log_file=tmp_path / "base.log")
     assert json.loads((base / "config.json").read_text())["type"] == "smolvla"
     assert isinstance(SmolVLAPolicy.from_pretrained(base).config, SmolVLAConfig)
 
-    policy = {"type": "retovla", "pretrained_path": str(base), "optimizer_lr": 1e-12, **common}
+    policy = train_policy(tiny_vlm, pretrained_path=str(base), optimizer_lr=1e-12)
     args = lerobot_train_command(toy_dataset, tmp_path / "reto", policy, steps=1, batch_size=2, log_freq=1)
     ckpt = run_lerobot_train(args, log_file=tmp_path / "reto.log")
     log = (tmp_path / "reto.log").read_text()

@@ -6,7 +6,7 @@ import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
-from conftest import IMG
+from conftest import IMG, train_policy
 from retovla.evaluation import (
     ScriptedExpertPolicy,
     evaluate,
@@ -16,7 +16,7 @@ from retovla.evaluation import (
 )
 from retovla.sim.demos import generate_dataset
 from retovla.sim.metaworld import EVAL_SEED_BASE, SUITES, EnvSettings, make_env, suite_tasks
-from retovla.training import TINY_POLICY_DEFAULTS, lerobot_train_command, run_lerobot_train
+from retovla.training import lerobot_train_command, run_lerobot_train
 
 TASK = "button-press-topdown-v3"
 SMALL = EnvSettings(cameras=("corner2", "topview"), image_size=IMG, episode_length=150)
@@ -88,14 +88,7 @@ def test_harness_reports_failure_of_a_policy_that_does_nothing():
 
 def test_trained_checkpoint_evaluates_without_renaming(dataset, tiny_vlm, tmp_path):
     root, _ = dataset
-    policy = {
-        "type": "retovla",
-        "vlm_model_name": str(tiny_vlm),
-        "resize_imgs_with_padding": [IMG, IMG],
-        "chunk_size": 5,
-        "n_action_steps": 5,
-        **TINY_POLICY_DEFAULTS,
-    }
+    policy = train_policy(tiny_vlm, chunk=5)
     repo = "local/retovla_metaworld"
     args = lerobot_train_command(root, tmp_path / "out", policy, repo_id=repo, steps=2, batch_size=2)
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
@@ -127,8 +120,7 @@ def test_cli_evaluates_a_checkpoint_in_a_fresh_process_with_video(dataset, tiny_
     import sys
 
     root, _ = dataset
-    policy = {"type": "retovla", "vlm_model_name": str(tiny_vlm), "resize_imgs_with_padding": [IMG, IMG]}
-    policy.update(chunk_size=5, n_action_steps=5, **TINY_POLICY_DEFAULTS)
+    policy = train_policy(tiny_vlm, chunk=5)
     args = lerobot_train_command(
         root, tmp_path / "out", policy, repo_id="local/retovla_metaworld", steps=1, batch_size=2
     )

@@ -39,6 +39,20 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
     return dict(curves)
 
 
+def checkpoint_gates(record: dict) -> dict[int, float]:
+    """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals)."""
+    from safetensors import safe_open
+
+    folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
+    gates = {}
+    for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
+        with safe_open(str(weights), "pt") as f:
+            if "model.register_injection.gate.logit" in f.keys():  # noqa: SIM118 (safe_open has no __contains__)
+                logit = f.get_tensor("model.register_injection.gate.logit").item()
+                gates[int(weights.parents[1].name)] = float(1 / (1 + np.exp(-logit)))
+    return gates
+
+
 # ------------------------------------------------------------------------------------------ table
 def compare(runs: list[dict], tasks: list[str], base_k: int, k: int) -> dict:
     """Per-task and overall success of K=base_k vs K=k, pooled over seeds, paired by (seed, task, eval seed)."""
@@ -201,6 +215,12 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
     folder.mkdir(parents=True, exist_ok=True)
     tasks = list(suite_tasks(s.suite))
     base_k, others = 0, [k for k in s.registers if k != 0]
+    generation = data / "retovla_generation.json"
+    phase_s = {
+        "data": json.loads(generation.read_text())["seconds"] if generation.is_file() else 0.0,
+        "train": sum(r["train"]["seconds"] for r in runs),
+        "eval": sum(r["eval"]["seconds"] for r in runs),
+    }
     lines = [
         "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
         "",
@@ -209,8 +229,10 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
         f"{s.eval_episodes} held-out episodes per task (seeds 1,000,000 + i, shared by both policies); "
         f"training seed(s) {', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every "
         f"{s.n_action_steps} actions.",
-        f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Wall time of this invocation: "
-        f"{wall_s / 60:.1f} min (finished phases are reused, so a rerun is faster than the first run).",
+        f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Time of the phases when they "
+        f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min, evaluation "
+        f"{phase_s['eval'] / 60:.1f} min (total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
+        f"{wall_s / 60:.1f} min (finished phases are reused).",
         "",
         "What trains: the whole model, VLM included, identically for both policies. SmolVLA freezes the VLM "
         "by default (`train_expert_only`, `freeze_vision_encoder`), which suits a pretrained backbone; here "
@@ -247,14 +269,18 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
     if plot_curves(runs, folder / "loss.png", "loss", "flow-matching loss", "Training loss (lerobot-train log)"):
         lines += ["## Training", "", "![training loss](loss.png)", ""]
     if plot_curves(runs, folder / "gate.png", "register_gate", "sigmoid(g)", "Register gate over training"):
-        gates = [training_curves(r["train"]).get("register_gate", {}) for r in runs if r["k"]]
-        final = [g[max(g)] for g in gates if g]
+        initial = 1 / (1 + np.exp(-s.policy_extra.get("gate_init", 0.0)))
         lines += [
             "![register gate](gate.png)",
             "",
-            f"Final sigmoid(g): {', '.join(f'{x:.3f}' for x in final)} (initial {1 / (1 + np.exp(-0.0)):.3f}).",
+            f"sigmoid(g) at the saved checkpoints (exact; the log rounds to 3 decimals), initial {initial:.4f}:",
             "",
         ]
+        for run in runs:
+            if run["k"]:
+                shown = ", ".join(f"step {step}: {g:.5f}" for step, g in checkpoint_gates(run["train"]).items())
+                lines.append(f"- {policy_name(run['k'])}, seed {run['seed']}: {shown}")
+        lines.append("")
     n_demo = s.episodes_per_task * len(tasks)
     lines.append(
         PAPER_SCALE.format(
