@@ -46,8 +46,13 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
     #: {layer index: (sigmoid(g) K_reg, sigmoid(g) V_reg)} for the current observation; set by
     #: `RetoVLAFlowMatching.embed_prefix`, read by the cross-attention layers until the next prefix.
     register_kv: dict[int, tuple[Tensor, Tensor]] | None = None
+    #: Analysis hook (None = off, no cost): called as recorder(layer, mask, query, keys, values,
+    #: num_registers) at every expert cross-attention, after the registers are appended.
+    attention_recorder: Callable | None = None
+    #: Prefix positions that hold image tokens (L_prefix bool), set with the prefix when recording.
+    prefix_image_mask: Tensor | None = None
     _image_features: list[Tensor] | None = None  # collects P while a prefix is embedded
-    _injection: tuple[int, tuple[Tensor, Tensor]] | None = None
+    _cross: tuple[int, int, tuple[Tensor, Tensor] | None] | None = None
 
     def embed_image(self, image: Tensor) -> Tensor:
         """LeRobot's image embedding (B x 3 x H x W -> B x N_img x D_vlm), also kept as P when asked."""
@@ -58,31 +63,36 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
 
     def forward_cross_attn_layer(self, model_layers, inputs_embeds, layer_idx, *args, **kwargs):
         registers = (self.register_kv or {}).get(layer_idx)
-        if registers is None:
+        if registers is None and self.attention_recorder is None:
             return super().forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
         # LeRobot 0.6.1 calls the attention interface twice in a cross-attention layer when it runs
         # without cache (training: VLM prefix self-attention, then the expert's cross-attention) and
         # once with a filled cache (denoising: the expert only). The expert's call is the last one.
         prefix_too = len(inputs_embeds) == 2 and not kwargs.get("past_key_values")
-        self._injection = (1 if prefix_too else 0, registers)
+        self._cross = (1 if prefix_too else 0, layer_idx, registers)
         try:
             return super().forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
         finally:
-            self._injection = None
+            self._cross = None
 
     def get_attention_interface(self) -> Callable:
         attend = super().get_attention_interface()
-        if self._injection is None:
+        if self._cross is None:
             return attend
-        expert_call, (reg_keys, reg_values) = self._injection
+        expert_call, layer_idx, registers = self._cross
         calls = itertools.count()
 
         def attend_with_registers(mask, batch_size, head_dim, query, keys, values):
             if next(calls) == expert_call:
-                # No RoPE on the register keys: registers summarise the whole scene and have no
-                # position (as DINOv2's registers get no position embedding). An unrotated key acts as
-                # a key at relative position 0 of the expert's queries, whose positions start at 0.
-                keys, values, mask = append_registers(keys, values, mask, reg_keys, reg_values)
+                num_registers = 0
+                if registers is not None:
+                    # No RoPE on the register keys: registers summarise the whole scene and have no
+                    # position (as DINOv2's registers get no position embedding). An unrotated key acts
+                    # as a key at relative position 0 of the expert's queries, whose positions start at 0.
+                    keys, values, mask = append_registers(keys, values, mask, *registers)
+                    num_registers = registers[0].shape[1]
+                if self.attention_recorder is not None:
+                    self.attention_recorder(layer_idx, mask, query, keys, values, num_registers)
             return attend(mask, batch_size, head_dim, query, keys, values)
 
         return attend_with_registers
@@ -119,7 +129,7 @@ class RetoVLAFlowMatching(VLAFlowMatching):
     def embed_prefix(self, images, img_masks, lang_tokens, lang_masks, state: Tensor = None):
         """LeRobot's prefix embedding; with registers, also R_scene and the register K/V (eq. 1-3)."""
         vlm = self.vlm_with_expert
-        if self.spatial_aggregator is None:
+        if self.spatial_aggregator is None and vlm.attention_recorder is None:
             vlm.register_kv = None
             return super().embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
         vlm._image_features = []
@@ -128,10 +138,26 @@ class RetoVLAFlowMatching(VLAFlowMatching):
             features = vlm._image_features
         finally:
             vlm._image_features = None
+        if vlm.attention_recorder is not None:
+            vlm.prefix_image_mask = self._image_positions(features, prefix[0].shape[1])
+        if self.spatial_aggregator is None:
+            vlm.register_kv = None
+            return prefix
         patches = torch.cat(features, dim=1)  # P: B x (cameras * N_img) x D_vlm
         valid = torch.cat([m[:, None].expand(-1, f.shape[1]) for m, f in zip(img_masks, features, strict=True)], 1)
         vlm.register_kv = self.register_injection(self.spatial_aggregator(patches, valid))
         return prefix
+
+    def _image_positions(self, features: list[Tensor], prefix_len: int) -> Tensor:
+        """L_prefix bool: which prefix tokens are image patches (LeRobot 0.6.1's layout: per camera
+        [2 start tokens] + N_img patches + [1 end token] with add_image_special_tokens, then language, state)."""
+        mask = torch.zeros(prefix_len, dtype=torch.bool)
+        start = 0
+        for f in features:
+            start += 2 if self.add_image_special_tokens else 0
+            mask[start : start + f.shape[1]] = True
+            start += f.shape[1] + (1 if self.add_image_special_tokens else 0)
+        return mask
 
 
 class RetoVLAPolicy(SmolVLAPolicy):

@@ -1,0 +1,127 @@
+"""The paper's analytical metrics on cases with known answers (issue 6, first part: capture and metrics)."""
+
+import pytest
+import torch
+from conftest import CHUNK, flow_inputs, make_batch, policy_fields
+
+from lerobot_policy_retovla import RetoVLAConfig
+from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+from retovla.analysis.attention import (
+    action_delta,
+    attention_masses,
+    attention_weights,
+    capture_cross_attention,
+    gate_override,
+    register_noise,
+    velocity,
+    without_registers,
+)
+
+
+def make_policy(vlm, **overrides):
+    torch.manual_seed(0)
+    return RetoVLAPolicy(RetoVLAConfig(**policy_fields(vlm), **overrides))
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_capture_changes_no_action(tiny_vlm, k):
+    policy = make_policy(tiny_vlm, num_register_tokens=k, register_layers="all")
+    policy.eval()
+    noise = flow_inputs()[0]
+    obs = make_batch(with_action=False)
+    off = policy.predict_action_chunk(obs, noise=noise)
+    with capture_cross_attention(policy) as records:
+        on = policy.predict_action_chunk(obs, noise=noise)
+    again = policy.predict_action_chunk(obs, noise=noise)
+    assert torch.equal(off, on) and torch.equal(off, again)
+    # every cross-attention layer (1 and 3 of the tiny VLM), every flow step
+    assert sorted({r["layer"] for r in records}) == [1, 3]
+    assert len(records) == 2 * policy.config.num_steps
+    assert policy.model.vlm_with_expert.attention_recorder is None
+
+
+def test_weights_match_the_attention_actually_used(tiny_vlm):
+    """alpha recomputed by the recorder reproduces the attention output LeRobot computes."""
+    policy = make_policy(tiny_vlm)
+    vlm = policy.model.vlm_with_expert
+    seen = []
+
+    def recorder(layer, mask, query, keys, values, num_registers):
+        alpha = attention_weights(mask, query, keys, vlm.num_attention_heads)
+        groups = vlm.num_attention_heads // values.shape[2]
+        out = torch.einsum("bhql,blhd->bqhd", alpha, values.float().repeat_interleave(groups, dim=2))
+        ref = vlm.eager_attention_forward(mask, query.shape[0], query.shape[-1], query, keys, values)
+        seen.append((out.flatten(2), ref))
+
+    vlm.attention_recorder = recorder
+    try:
+        policy.forward(make_batch())
+    finally:
+        vlm.attention_recorder = None
+    assert seen and all(torch.allclose(a, b, atol=1e-5) for a, b in seen)
+
+
+def test_masses_sum_to_one_and_registers_hold_mass(tiny_vlm):
+    policy = make_policy(tiny_vlm, register_layers="all", gate_init=3.0)
+    with capture_cross_attention(policy) as records:
+        policy.forward(make_batch())
+    masses = attention_masses(records)
+    assert sorted(masses["layers"]) == [1, 3]
+    for m in [masses, *masses["layers"].values()]:
+        assert m["M_reg"] + m["M_img"] + m["M_rest"] == pytest.approx(1.0, abs=1e-5)
+        assert 0 < m["M_reg"] < 1 and 0 < m["M_img"] < 1 and m["M_rest"] > 0
+    baseline = make_policy(tiny_vlm, num_register_tokens=0)
+    with capture_cross_attention(baseline) as records:
+        baseline.forward(make_batch())
+    base = attention_masses(records)
+    assert base["M_reg"] == 0.0 and base["M_img"] + base["M_rest"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_image_mask_marks_exactly_the_image_tokens(tiny_vlm):
+    policy = make_policy(tiny_vlm)
+    with capture_cross_attention(policy) as records:
+        policy.forward(make_batch())
+    mask = records[0]["image_mask"]
+    assert mask[:16].all() and not mask[16:].any()  # 16 tokens per 64 px camera, then language and state
+
+
+def test_closed_gate_adds_nothing_to_values_but_keeps_mass(tiny_vlm):
+    policy = make_policy(tiny_vlm, gate_init=2.0)
+    batch = make_batch()
+    noise, time = flow_inputs()
+    with gate_override(policy, 0.0), capture_cross_attention(policy) as records:
+        v_closed = velocity(policy, batch, noise, time)
+        reg_values = policy.model.vlm_with_expert.register_kv[3][1]
+    assert torch.equal(reg_values, torch.zeros_like(reg_values))  # sigmoid(g) V_reg = 0: no value added
+    assert attention_masses(records)["M_reg"] > 0.01  # logits 0, not -inf: the registers keep mass
+    with without_registers(policy):
+        v_removed = velocity(policy, batch, noise, time)
+    assert not torch.allclose(v_closed, v_removed, atol=1e-6)  # renormalised weights: not the baseline
+    assert v_closed.shape == (2, CHUNK, 32)
+
+
+def test_gate_sweep_action_delta(tiny_vlm):
+    policy = make_policy(tiny_vlm, gate_init=0.0)
+    batch, (noise, time) = make_batch(), flow_inputs()
+    reference = velocity(policy, batch, noise, time)
+    deltas = {}
+    for value in (0.0, 0.5, 1.0):
+        with gate_override(policy, value):
+            deltas[value] = action_delta(reference, velocity(policy, batch, noise, time))
+    assert deltas[0.5] == pytest.approx(0.0, abs=1e-6)  # sigmoid(0) = 0.5 is the learned gate here
+    assert deltas[0.0] > 1e-4 and deltas[1.0] > 1e-4
+    with pytest.raises(ValueError, match="must lie in"):
+        with gate_override(policy, 1.5):
+            pass
+
+
+def test_register_noise(tiny_vlm):
+    policy = make_policy(tiny_vlm, gate_init=2.0)
+    batch, (noise, time) = make_batch(), flow_inputs()
+    reference = velocity(policy, batch, noise, time)
+    with register_noise(policy, scale=0.0):
+        assert torch.equal(velocity(policy, batch, noise, time), reference)
+    with register_noise(policy, scale=1.0):
+        noisy = velocity(policy, batch, noise, time)
+    assert action_delta(reference, noisy) > 1e-4
+    assert torch.equal(velocity(policy, batch, noise, time), reference)  # the hook is gone
