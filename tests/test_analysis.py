@@ -2,8 +2,8 @@
 
 import pytest
 import torch
-from conftest import CHUNK, flow_inputs, make_batch, policy_fields
 
+from conftest import CHUNK, flow_inputs, make_batch, policy_fields
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.analysis.attention import (
@@ -110,9 +110,8 @@ def test_gate_sweep_action_delta(tiny_vlm):
             deltas[value] = action_delta(reference, velocity(policy, batch, noise, time))
     assert deltas[0.5] == pytest.approx(0.0, abs=1e-6)  # sigmoid(0) = 0.5 is the learned gate here
     assert deltas[0.0] > 1e-4 and deltas[1.0] > 1e-4
-    with pytest.raises(ValueError, match="must lie in"):
-        with gate_override(policy, 1.5):
-            pass
+    with pytest.raises(ValueError, match="must lie in"), gate_override(policy, 1.5):
+        pass
 
 
 def test_register_noise(tiny_vlm):
