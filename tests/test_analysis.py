@@ -124,3 +124,15 @@ def test_register_noise(tiny_vlm):
         noisy = velocity(policy, batch, noise, time)
     assert action_delta(reference, noisy) > 1e-4
     assert torch.equal(velocity(policy, batch, noise, time), reference)  # the hook is gone
+
+
+def test_analyze_reports_every_metric(tiny_vlm):
+    from retovla.analysis.run import GATE_VALUES, analyze
+
+    result = analyze(make_policy(tiny_vlm, gate_init=0.0), make_batch(with_action=False))
+    assert set(result["gate_sweep_action_delta"]) == set(GATE_VALUES)
+    assert result["gate_sweep_action_delta"][0.5] == pytest.approx(0.0, abs=1e-6)  # the learned sigmoid(g)
+    assert result["noise_action_delta"] > 0 and result["no_registers_action_delta"] > 0
+    assert result["masses"]["M_reg"] > 0 and result["velocity_norm"] > 0
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False))
+    assert base["masses"]["M_reg"] == 0.0 and "gate_sweep_action_delta" not in base

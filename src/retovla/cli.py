@@ -108,6 +108,15 @@ def _run(args: argparse.Namespace) -> None:
     print(f"report: {report}")
 
 
+def _analyze(args: argparse.Namespace) -> None:
+    import json
+
+    from .analysis.run import analyze_checkpoint
+
+    result = analyze_checkpoint(args.checkpoint, args.dataset, args.frames, args.out)
+    print(json.dumps(result, indent=2))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -204,6 +213,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=64, help="with 'expert': image size (default: 64)")
     p.add_argument("--out", default="eval.json", help="per-episode results JSON (default: eval.json)")
     p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser(
+        "analyze",
+        help="register metrics of a checkpoint on dataset frames: attention masses, gate sweep, noise",
+        description="At fixed flow-matching noise and time: the expert's cross-attention mass on register, "
+        "image and other keys (M_reg, M_img; the paper's appendix), the action delta ||v - v_hat|| when sigmoid(g) "
+        "is swept over [0, 1], and when R_scene is replaced by Gaussian noise of matched statistics.",
+    )
+    p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), RetoVLA or SmolVLA")
+    p.add_argument("--dataset", required=True, help="LeRobotDataset folder whose frames are analysed")
+    p.add_argument("--frames", type=int, default=32, help="frames spread over the dataset (default: 32)")
+    p.add_argument("--out", default="analysis.json", help="results JSON (default: analysis.json)")
+    p.set_defaults(func=_analyze)
     return parser
 
 
