@@ -73,3 +73,9 @@ def test_demo_runs_end_to_end_and_reuses_finished_phases(tmp_path, tiny_vlm):
     again = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert {row["K"]: row["train_s"] for row in again["rows"]} == first
     assert again["wall_s"] < results["wall_s"]
+
+
+def test_register_noise_needs_registers(capsys):
+    with pytest.raises(SystemExit):
+        main(["evaluate", "expert", "--suite", "button-press-topdown-v3", "--register-noise", "1.0"])
+    assert "--register-noise needs a RetoVLA checkpoint with registers" in capsys.readouterr().err

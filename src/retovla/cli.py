@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -65,18 +66,27 @@ def _evaluate(args: argparse.Namespace) -> None:
     else:
         policy, pre, post = load_checkpoint(args.checkpoint, args.n_action_steps, args.device)
         settings = settings_for_policy(policy, args.episode_length)
-    results = evaluate(
-        policy,
-        pre,
-        post,
-        suite_tasks(args.suite),
-        args.episodes,
-        settings,
-        batch_size=args.batch_size,
-        videos_dir=args.videos_dir or str(Path(args.out).parent / "videos"),
-        videos_per_task=args.videos,
-    )
+    noise = contextlib.nullcontext()
+    if args.register_noise:
+        from .analysis.attention import register_noise
+
+        if getattr(getattr(policy, "model", None), "spatial_aggregator", None) is None:
+            raise ValueError("--register-noise needs a RetoVLA checkpoint with registers (K > 0).")
+        noise = register_noise(policy, scale=args.register_noise)
+    with noise:
+        results = evaluate(
+            policy,
+            pre,
+            post,
+            suite_tasks(args.suite),
+            args.episodes,
+            settings,
+            batch_size=args.batch_size,
+            videos_dir=args.videos_dir or str(Path(args.out).parent / "videos"),
+            videos_per_task=args.videos,
+        )
     results["checkpoint"] = str(args.checkpoint)
+    results["register_noise"] = args.register_noise
     save_results(results, args.out)
     print(results_table(results))
     print(f"{len(results['episodes'])} episodes, {results['episodes_per_minute']:.1f}/min -> {args.out}")
@@ -212,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="corner2", help="with 'expert': cameras to render (default: corner2)")
     p.add_argument("--image-size", type=int, default=64, help="with 'expert': image size (default: 64)")
     p.add_argument("--out", default="eval.json", help="per-episode results JSON (default: eval.json)")
+    p.add_argument(
+        "--register-noise",
+        type=float,
+        default=0.0,
+        help="replace R_scene by (1-s) R_scene + s N(matched mean, std) (the paper's noise test: 1.0; default 0)",
+    )
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser(
