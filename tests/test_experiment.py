@@ -103,3 +103,22 @@ def test_interrupted_training_resumes_from_its_last_checkpoint(minimal_run, tiny
     assert any("resume" in log for log in record["logs"])
     resumed = Path(next(log for log in record["logs"] if "resume" in log))
     assert "resume=True" in resumed.read_text().replace("'resume': True", "resume=True")
+
+
+def test_register_count_ablation_table(tmp_path):
+    """Several K: one comparison per K against K=0, and the appendix's ablation table and plot."""
+    settings = preset("minimal", registers=(0, 2, 4), eval_episodes=1)
+    report = run_experiment(settings, tmp_path)
+    text = report.read_text()
+    assert "## Register-count ablation" in text and "| SmolVLA (baseline) | 0 |" in text
+    assert "| RetoVLA | 2 |" in text and "| RetoVLA | 4 |" in text
+    assert (report.parent / "ablation.png").stat().st_size > 5000
+    assert "SmolVLA vs RetoVLA (K=4)" in text
+
+
+def test_cli_registers_flag_needs_the_baseline(capsys):
+    from retovla.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["run", "--preset", "minimal", "--registers", "2,4"])
+    assert "--registers must list K=0" in capsys.readouterr().err

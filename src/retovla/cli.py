@@ -111,6 +111,11 @@ def _run(args: argparse.Namespace) -> None:
         overrides["seeds"] = tuple(range(args.seeds))
     if args.cameras is not None:
         overrides["cameras"] = tuple(c.strip() for c in args.cameras.split(","))
+    if args.registers is not None:
+        ks = tuple(int(k) for k in args.registers.split(","))
+        if 0 not in ks or len(ks) < 2:
+            raise ValueError(f"--registers must list K=0 (the baseline) and at least one K > 0; got {args.registers}.")
+        overrides["registers"] = ks
     settings = preset(args.preset, **overrides)
     command = "retovla run " + " ".join(sys.argv[2:]) if len(sys.argv) > 1 else "retovla run"
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
@@ -167,6 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes per task and policy")
     p.add_argument("--suite", default=None, help="suite or comma-separated tasks (default: spatial)")
     p.add_argument("--cameras", default=None, help="corner2 and/or topview (default: corner2)")
+    p.add_argument(
+        "--registers",
+        default=None,
+        help="register counts to compare, with 0 (default: 0,2); the paper's ablation: 0,2,4,12,16",
+    )
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
     p.add_argument("--gpus", type=int, default=None, help="> 1: multi-GPU training through accelerate launch")
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")

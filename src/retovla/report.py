@@ -179,6 +179,45 @@ def plot_success(cmp: dict, tasks: list[str], k: int, path: Path) -> None:
     plt.close(fig)
 
 
+def ablation_section(comparisons: dict, tasks: list[str], folder: Path) -> list[str]:
+    """The appendix's register-count ablation: MSR per K, against the K=0 baseline, and a plot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    first = next(iter(comparisons.values()))
+    base_msr = float(np.mean([first["rows"][t]["base_rate"] for t in tasks]))
+    rows = [(0, base_msr, first["rows"]["overall"]["base_ci"], None)]
+    for k, cmp in sorted(comparisons.items(), key=lambda kv: int(kv[0])):
+        msr = float(np.mean([cmp["rows"][t]["new_rate"] for t in tasks]))
+        rows.append((int(k), msr, cmp["rows"]["overall"]["new_ci"], cmp["rows"]["overall"]["mcnemar"]["pvalue"]))
+    lines = [
+        "## Register-count ablation",
+        "",
+        "| Model | # Register Tokens | MSR | 95% CI (all episodes) | Δ vs K=0 | McNemar p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k, msr, ci, p in rows:
+        name = "SmolVLA (baseline)" if k == 0 else "RetoVLA"
+        delta, pval = ("", "") if p is None else (f"{100 * (msr - base_msr):+.1f}%p", f"{p:.3f}")
+        lines.append(f"| {name} | {k} | {_pct(msr)} | [{_pct(ci[0])}, {_pct(ci[1])}] | {delta} | {pval} |")
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ks = [r[0] for r in rows]
+    msr = np.array([r[1] for r in rows])
+    err = np.array([[r[1] - r[2][0] for r in rows], [r[2][1] - r[1] for r in rows]])
+    ax.errorbar(ks, 100 * msr, yerr=100 * err, fmt="o-", capsize=3)
+    ax.set_xlabel("number of register tokens K")
+    ax.set_ylabel("mean success rate (%)")
+    ax.set_title("Register-count ablation (95% Wilson CI)")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "ablation.png", dpi=120)
+    plt.close(fig)
+    return [*lines, "", "![register-count ablation](ablation.png)", ""]
+
+
 # ----------------------------------------------------------------------------------------- report
 PAPER_SCALE = """\
 ## Distance to the paper's scale
@@ -266,6 +305,8 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
             )
         plot_success(cmp, tasks, k, folder / f"success_k{k}.png")
         lines += ["", f"![success per task](success_k{k}.png)", ""]
+    if len(others) > 1:
+        lines += ablation_section(summary["comparisons"], tasks, folder)
     if plot_curves(runs, folder / "loss.png", "loss", "flow-matching loss", "Training loss (lerobot-train log)"):
         lines += ["## Training", "", "![training loss](loss.png)", ""]
     if plot_curves(runs, folder / "gate.png", "register_gate", "sigmoid(g)", "Register gate over training"):
