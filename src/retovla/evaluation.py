@@ -93,7 +93,7 @@ def identity_processors():
     post = PolicyProcessorPipeline(
         steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
     )
-    return PolicyProcessorPipeline(steps=[]), post
+    return _identity(), post
 
 
 def load_checkpoint(checkpoint: str | Path, n_action_steps: int | None = None, device: str = "cpu"):
