@@ -205,19 +205,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
         only the register parameters may be new; they are listed in a warning.
         """
         if config is None:
-            hub_kwargs = {
-                k: kwargs[k]
-                for k in (
-                    "force_download",
-                    "resume_download",
-                    "proxies",
-                    "token",
-                    "cache_dir",
-                    "local_files_only",
-                    "revision",
-                )
-                if k in kwargs
-            }
+            hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         if not isinstance(config, RetoVLAConfig):
             config = to_retovla_config(config)
