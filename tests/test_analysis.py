@@ -136,3 +136,29 @@ def test_analyze_reports_every_metric(tiny_vlm):
     assert result["masses"]["M_reg"] > 0 and result["velocity_norm"] > 0
     base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False))
     assert base["masses"]["M_reg"] == 0.0 and "gate_sweep_action_delta" not in base
+
+
+def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_policy_retovla import make_retovla_pre_post_processors
+    from retovla.analysis.run import rollout_masses
+    from retovla.sim.metaworld import EnvSettings
+
+    fields = policy_fields(tiny_vlm)
+    fields["input_features"] = {
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+    }
+    torch.manual_seed(0)
+    cfg = RetoVLAConfig(**fields)
+    policy = RetoVLAPolicy(cfg)
+    stats = {k: {"mean": torch.zeros(4), "std": torch.ones(4)} for k in ("observation.state", "action")}
+    pre, post = make_retovla_pre_post_processors(cfg, stats)
+    settings = EnvSettings(cameras=("corner2",), image_size=64, episode_length=8)
+    result = rollout_masses(policy, pre, post, ["button-press-topdown-v3"], 2, settings)
+    assert len(result["episodes"]) == 2
+    for ep in result["episodes"]:
+        assert ep["M_reg"] + ep["M_img"] + ep["M_rest"] == pytest.approx(1.0, abs=1e-5) and ep["M_reg"] > 0
+    assert result["by_outcome"]["failure"]["episodes"] == 2  # 8 steps: an untrained policy cannot succeed
+    assert "reset" not in vars(policy)  # the episode marker is removed again

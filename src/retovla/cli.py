@@ -128,7 +128,9 @@ def _analyze(args: argparse.Namespace) -> None:
 
     from .analysis.run import analyze_checkpoint
 
-    result = analyze_checkpoint(args.checkpoint, args.dataset, args.frames, args.out)
+    result = analyze_checkpoint(
+        args.checkpoint, args.dataset, args.frames, args.out, args.rollouts, args.suite, args.episode_length
+    )
     print(json.dumps(result, indent=2))
 
 
@@ -251,6 +253,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True, help="LeRobotDataset folder whose frames are analysed")
     p.add_argument("--frames", type=int, default=32, help="frames spread over the dataset (default: 32)")
     p.add_argument("--out", default="analysis.json", help="results JSON (default: analysis.json)")
+    p.add_argument(
+        "--rollouts",
+        type=int,
+        default=0,
+        help="also: masses over N held-out episodes per task, split by success and failure (default: 0)",
+    )
+    p.add_argument("--suite", default="spatial", help="with --rollouts: suite or tasks (default: spatial)")
+    p.add_argument("--episode-length", type=int, default=150, help="with --rollouts: step limit (default: 150)")
     p.set_defaults(func=_analyze)
     return parser
 

@@ -67,14 +67,63 @@ def analyze(policy, batch: dict, seed: int = 0) -> dict:
 
 
 def analyze_checkpoint(
-    checkpoint: str | Path, dataset_root: str | Path, frames: int = 32, out: str | Path | None = None
-):
-    from ..evaluation import load_checkpoint
+    checkpoint: str | Path,
+    dataset_root: str | Path,
+    frames: int = 32,
+    out: str | Path | None = None,
+    rollouts: int = 0,
+    suite: str = "spatial",
+    episode_length: int = 150,
+) -> dict:
+    """`analyze` on dataset frames; with `rollouts` > 0 also `rollout_masses` (that many episodes per task)."""
+    from ..evaluation import load_checkpoint, settings_for_policy
+    from ..sim.metaworld import suite_tasks
 
-    policy, pre, _ = load_checkpoint(checkpoint)
+    policy, pre, post = load_checkpoint(checkpoint)
     policy.eval()
     result = {"checkpoint": str(checkpoint), **analyze(policy, dataset_batch(dataset_root, pre, frames))}
+    if rollouts:
+        settings = settings_for_policy(policy, episode_length)
+        result["rollouts"] = rollout_masses(policy, pre, post, suite_tasks(suite), rollouts, settings)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(result, indent=2))
     return result
+
+
+def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, settings) -> dict:
+    """M_reg / M_img per closed-loop episode (held-out seeds), and their mean ± std by outcome (Fig. 4a-b)."""
+    import numpy as np
+
+    from ..evaluation import evaluate
+
+    starts: list[int] = []
+    reset = policy.reset
+
+    def marked_reset():  # LeRobot's rollout resets the policy once at the start of every episode
+        starts.append(len(records))
+        reset()
+
+    with capture_cross_attention(policy) as records:
+        policy.reset = marked_reset
+        try:
+            results = evaluate(policy, preprocessor, postprocessor, tuple(tasks), episodes, settings)
+        finally:
+            del policy.reset  # back to the class's method
+    if len(starts) != len(results["episodes"]):
+        raise RuntimeError(f"expected one policy reset per episode; saw {len(starts)} for {len(results['episodes'])}")
+    bounds = [*starts[1:], len(records)]
+    per_episode = []
+    for ep, start, end in zip(results["episodes"], starts, bounds, strict=True):
+        masses = attention_masses(records[start:end])
+        per_episode.append({**ep, "M_reg": masses["M_reg"], "M_img": masses["M_img"], "M_rest": masses["M_rest"]})
+    by_outcome = {}
+    for outcome, name in ((True, "success"), (False, "failure")):
+        group = [e for e in per_episode if e["success"] is outcome]
+        if group:
+            by_outcome[name] = {
+                "episodes": len(group),
+                **{f"{m}_mean": float(np.mean([e[m] for e in group])) for m in ("M_reg", "M_img")},
+                **{f"{m}_std": float(np.std([e[m] for e in group])) for m in ("M_reg", "M_img")},
+            }
+    return {"episodes": per_episode, "by_outcome": by_outcome}
