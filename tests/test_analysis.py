@@ -162,3 +162,20 @@ def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
         assert ep["M_reg"] + ep["M_img"] + ep["M_rest"] == pytest.approx(1.0, abs=1e-5) and ep["M_reg"] > 0
     assert result["by_outcome"]["failure"]["episodes"] == 2  # 8 steps: an untrained policy cannot succeed
     assert "reset" not in vars(policy)  # the episode marker is removed again
+
+
+def test_analysis_plots(tiny_vlm, tmp_path):
+    from retovla.analysis.plots import plot_analysis
+    from retovla.analysis.run import analyze
+
+    result = analyze(make_policy(tiny_vlm, register_layers="all"), make_batch(with_action=False))
+    result["rollouts"] = {
+        "by_outcome": {
+            "failure": {"episodes": 2, "M_reg_mean": 0.1, "M_reg_std": 0.01, "M_img_mean": 0.5, "M_img_std": 0.05}
+        }
+    }
+    paths = plot_analysis(result, tmp_path)
+    assert [p.name for p in paths] == ["masses.png", "gate_sweep.png", "outcome.png"]
+    assert all(p.stat().st_size > 5000 for p in paths)
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False))
+    assert [p.name for p in plot_analysis(base, tmp_path / "base")] == ["masses.png"]

@@ -126,12 +126,16 @@ def _run(args: argparse.Namespace) -> None:
 def _analyze(args: argparse.Namespace) -> None:
     import json
 
+    from .analysis.plots import plot_analysis
     from .analysis.run import analyze_checkpoint
 
     result = analyze_checkpoint(
         args.checkpoint, args.dataset, args.frames, args.out, args.rollouts, args.suite, args.episode_length
     )
-    print(json.dumps(result, indent=2))
+    shown = {k: v for k, v in result.items() if k != "rollouts"}
+    print(json.dumps(shown, indent=2))
+    for path in plot_analysis(result, Path(args.out).parent):
+        print(f"plot: {path}")
 
 
 def build_parser() -> argparse.ArgumentParser:
