@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -117,7 +118,7 @@ def _run(args: argparse.Namespace) -> None:
             raise ValueError(f"--registers must list K=0 (the baseline) and at least one K > 0; got {args.registers}.")
         overrides["registers"] = ks
     settings = preset(args.preset, **overrides)
-    command = "retovla run " + " ".join(sys.argv[2:]) if len(sys.argv) > 1 else "retovla run"
+    command = "retovla " + shlex.join(args.argv)
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
     print(report.read_text())
     print(f"report: {report}")
@@ -271,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.argv = argv  # recorded in the report as the exact command
     try:
         args.func(args)
     except (ValueError, RuntimeError, FileNotFoundError, FileExistsError) as err:

@@ -20,7 +20,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -243,7 +243,3 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
             runs.append({"seed": seed, "k": k, "train": record, "eval": results})
     wall = time.perf_counter() - started
     return write_report(s, runs, out / "report", wall_s=wall, command=command, data=data)
-
-
-def settings_dict(s: ExperimentSettings) -> dict:
-    return asdict(s)

@@ -13,7 +13,7 @@ Seeds: training episode i of a task starts from seed `TRAIN_SEED_BASE + i`, eval
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -77,7 +77,6 @@ class EnvSettings:
     image_size: int = 64
     episode_length: int = 200
     fast_render: bool = True  # shadows and multisampling off (about 6x faster, same scene)
-    extra: dict = field(default_factory=dict)
 
 
 def _lerobot_env_cls():
