@@ -48,4 +48,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[dev]'
 HF_HUB_OFFLINE=1 .venv/bin/retovla tiny-vlm >/dev/null
+# LIBERO offline: link hf-libero's assets folder to the bundled meshes, then check nothing else is missing
+HF_HUB_OFFLINE=1 .venv/bin/retovla libero check --fix
 echo "setup.sh: ready (.venv, $(.venv/bin/python --version))"

@@ -110,6 +110,8 @@ def _run(args: argparse.Namespace) -> None:
     }
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
+    if args.libero_tasks is not None:
+        overrides["libero_tasks"] = tuple(int(t) for t in args.libero_tasks.split(","))
     if args.cameras is not None:
         overrides["cameras"] = tuple(c.strip() for c in args.cameras.split(","))
     if args.registers is not None:
@@ -160,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "run",
-        help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on the Meta-World suite, evaluate, report",
+        help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on Meta-World or LIBERO, evaluate, report",
         description="Builds the tiny VLM and the scripted-expert demonstrations, trains both policies with "
         "lerobot-train (same data, seeds, steps), evaluates them closed-loop on held-out seeds and writes "
         "OUT/report/report.md with the per-task table (Wilson intervals, paired McNemar tests) and plots. "
@@ -169,16 +171,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--preset",
         default="default",
-        help="default (about 15 min on 2 CPU cores), stats (3 seeds, "
-        "50 held-out episodes per task), minimal (seconds, for tests)",
+        help="default (Meta-World, about 15 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
+        "task), libero (LIBERO-Spatial, scripted demos, see README for its time), libero-stats, minimal (tests)",
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")
     p.add_argument("--steps", type=int, default=None, help="training steps per policy")
     p.add_argument("--episodes", type=int, default=None, help="scripted demonstrations per task")
     p.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes per task and policy")
-    p.add_argument("--suite", default=None, help="suite or comma-separated tasks (default: spatial)")
-    p.add_argument("--cameras", default=None, help="corner2 and/or topview (default: corner2)")
+    p.add_argument(
+        "--suite", default=None, help="Meta-World suite or tasks (default: spatial); libero presets: a LIBERO suite"
+    )
+    p.add_argument("--libero-tasks", default=None, help="libero presets: comma-separated task indices (default: all)")
+    p.add_argument("--cameras", default=None, help="Meta-World: corner2 and/or topview (default: corner2)")
     p.add_argument(
         "--registers",
         default=None,
@@ -267,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default="spatial", help="with --rollouts: suite or tasks (default: spatial)")
     p.add_argument("--episode-length", type=int, default=150, help="with --rollouts: step limit (default: 150)")
     p.set_defaults(func=_analyze)
+
+    from .cli_libero import add_libero_parser
+
+    add_libero_parser(sub)
     return parser
 
 

@@ -1,4 +1,8 @@
-"""The main job: SmolVLA (K=0) vs RetoVLA (K=2) on the offline Meta-World suite, end to end.
+"""The main job: SmolVLA (K=0) vs RetoVLA (K=2) on an offline benchmark, end to end.
+
+Benchmarks: the Meta-World spatial suite (`benchmark="metaworld"`, the default preset) or
+LIBERO-Spatial with scripted demonstrations (`benchmark="libero"`, the `libero` preset), evaluated
+on LIBERO's fixed init states.
 
 Phases, each a folder under `out/` that is reused when it was finished with the same settings:
 
@@ -20,7 +24,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -33,7 +37,10 @@ from .training import TINY_POLICY_DEFAULTS, lerobot_train_command
 
 @dataclass
 class ExperimentSettings:
-    suite: str = "spatial"
+    benchmark: str = "metaworld"  # or "libero"
+    suite: str = "spatial"  # Meta-World suite or tasks; for LIBERO a suite name (libero_spatial, ...)
+    libero_tasks: tuple[int, ...] | None = None  # LIBERO task indices (None: all 10)
+    fast_render: bool = True  # LIBERO: no multisampling/reflections, for demos and evaluation alike
     cameras: tuple[str, ...] = ("corner2",)
     image_size: int = 64
     episodes_per_task: int = 10  # training demonstrations per task
@@ -63,6 +70,39 @@ class ExperimentSettings:
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000},
+    # LIBERO-Spatial, all 10 tasks: 4 scripted demos per task at 64 px, evaluation on init states 0-1
+    "libero": {
+        "benchmark": "libero",
+        "suite": "libero_spatial",
+        "episodes_per_task": 4,
+        "action_noise": 0.0,
+        "steps": 1500,
+        "eval_episodes": 2,
+        "eval_episode_length": 280,
+    },
+    "libero-stats": {
+        "benchmark": "libero",
+        "suite": "libero_spatial",
+        "episodes_per_task": 20,
+        "action_noise": 0.0,
+        "steps": 6000,
+        "eval_episodes": 50,
+        "eval_episode_length": 280,
+        "seeds": (0, 1, 2),
+    },
+    "libero-minimal": {
+        "benchmark": "libero",
+        "suite": "libero_spatial",
+        "libero_tasks": (0,),
+        "episodes_per_task": 1,
+        "action_noise": 0.0,
+        "steps": 2,
+        "batch_size": 2,
+        "eval_episodes": 1,
+        "eval_episode_length": 5,
+        "chunk_size": 4,
+        "n_action_steps": 4,
+    },
     "minimal": {
         "suite": "button-press-topdown-v3",
         "episodes_per_task": 1,
@@ -80,7 +120,20 @@ PRESETS: dict[str, dict] = {
 def preset(name: str, **overrides) -> ExperimentSettings:
     if name not in PRESETS:
         raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(PRESETS)}.")
-    return replace(ExperimentSettings(**PRESETS[name]), **overrides)
+    s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
+    if s.benchmark not in ("metaworld", "libero"):
+        raise ValueError(f"Unknown benchmark {s.benchmark!r}; choose metaworld or libero.")
+    return s
+
+
+def task_names(s: ExperimentSettings) -> list[str]:
+    """The report's task names: Meta-World task names, or `<libero suite>/<task index>`."""
+    if s.benchmark == "libero":
+        from .sim.libero import check_suite
+
+        check_suite(s.suite)
+        return [f"{s.suite}/{t}" for t in (s.libero_tasks if s.libero_tasks is not None else range(10))]
+    return list(suite_tasks(s.suite))
 
 
 def _key(payload: dict) -> str:
@@ -89,6 +142,8 @@ def _key(payload: dict) -> str:
 
 # ------------------------------------------------------------------------------------------- phases
 def build_data(s: ExperimentSettings, out: Path, fresh: bool = False) -> Path:
+    if s.benchmark == "libero":
+        return _build_libero_data(s, out, fresh)
     from .sim.demos import META_FILE, generate_dataset
 
     spec = {
@@ -100,6 +155,25 @@ def build_data(s: ExperimentSettings, out: Path, fresh: bool = False) -> Path:
         return root
     shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
     generate_dataset(root, suite_tasks(s.suite), s.episodes_per_task, s.env(), s.action_noise)
+    return root
+
+
+def _build_libero_data(s: ExperimentSettings, out: Path, fresh: bool) -> Path:
+    from .sim.libero_demos import META_FILE, LiberoDemoSettings, generate_libero_dataset
+
+    settings = LiberoDemoSettings(
+        suite=s.suite,
+        task_ids=None if s.libero_tasks is None else list(s.libero_tasks),
+        episodes=s.episodes_per_task,
+        image_size=s.image_size,
+        fast_render=s.fast_render,
+        action_noise=s.action_noise,
+    )
+    root = out / "data" / f"libero_{_key(asdict(settings))}"
+    if (root / META_FILE).is_file() and not fresh:
+        return root
+    shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
+    generate_libero_dataset(root, settings)
     return root
 
 
@@ -152,7 +226,7 @@ def train(s: ExperimentSettings, data: Path, vlm: Path, seed: int, k: int, out: 
         data,
         run / "lerobot",
         policy_fields(s, vlm, k),
-        repo_id="local/retovla_metaworld",
+        repo_id=f"local/retovla_{s.benchmark}",
         steps=s.steps,
         batch_size=s.batch_size,
         seed=1000 + seed,
@@ -216,13 +290,31 @@ def evaluate_run(s: ExperimentSettings, record: dict, seed: int, k: int, out: Pa
         if cached.get("spec") == spec:
             return cached
     policy, pre, post = load_checkpoint(record["checkpoint"], s.n_action_steps, s.device)
-    env = settings_for_policy(policy, horizon)
-    results = evaluate(
-        policy, pre, post, suite_tasks(s.suite), s.eval_episodes, env, progress=f"eval seed {seed} K={k}"
-    )
+    if s.benchmark == "libero":
+        results = _evaluate_libero(s, policy, pre, post, horizon)
+    else:
+        env = settings_for_policy(policy, horizon)
+        results = evaluate(
+            policy, pre, post, suite_tasks(s.suite), s.eval_episodes, env, progress=f"eval seed {seed} K={k}"
+        )
     results["spec"] = spec
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2))
+    return results
+
+
+def _evaluate_libero(s: ExperimentSettings, policy, pre, post, horizon: int) -> dict:
+    """LIBERO results, with records also in the report's shape (task name, `seed` = init state)."""
+    from .libero_eval import evaluate_libero
+
+    tasks = None if s.libero_tasks is None else list(s.libero_tasks)
+    results = evaluate_libero(
+        policy, pre, post, s.suite, tasks, s.eval_episodes, fast_render=s.fast_render, episode_length=horizon
+    )
+    results["libero_tasks"] = results["tasks"]
+    for ep in results["episodes"]:
+        ep["task"], ep["seed"] = f"{ep['suite']}/{ep['task_id']}", ep["init_state"]
+    results["tasks"] = {f"{s.suite}/{t}": v for t, v in results["libero_tasks"].items()}
     return results
 
 

@@ -248,11 +248,45 @@ accelerate's multi-GPU launch).
 """
 
 
+def _setup_lines(s, tasks: list[str]) -> list[str]:
+    if s.benchmark == "libero":
+        return [
+            f"# SmolVLA vs RetoVLA on {s.suite} (scripted demonstrations, offline)",
+            "",
+            f"Tasks {', '.join(tasks)}; LeRobot's LIBERO layout (agentview + wrist camera) at {s.image_size} px"
+            f"{', fast rendering' if s.fast_render else ''}; {s.episodes_per_task} scripted demonstrations per task "
+            f"(LIBERO's random placement, training seeds); {s.steps} training steps, batch {s.batch_size}; "
+            f"{s.eval_episodes} episodes per task on LIBERO's fixed init states 0..{s.eval_episodes - 1} "
+            f"(shared by both policies, never seen in training); training seed(s) {', '.join(map(str, s.seeds))}; "
+            f"chunk {s.chunk_size}, replanning every {s.n_action_steps} actions.",
+        ]
+    return [
+        "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
+        "",
+        f"Suite `{s.suite}` ({', '.join(tasks)}); cameras {', '.join(s.cameras)} at {s.image_size} px; "
+        f"{s.episodes_per_task} scripted demonstrations per task; {s.steps} training steps, batch {s.batch_size}; "
+        f"{s.eval_episodes} held-out episodes per task (seeds 1,000,000 + i, shared by both policies); "
+        f"training seed(s) {', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every "
+        f"{s.n_action_steps} actions.",
+    ]
+
+
+def _libero_tables(runs: list[dict], base_k: int, k: int) -> list[str]:
+    """The paper's appendix-format tables (per task index, MSR, change in %p) for one K."""
+    from .libero_tables import tables_markdown
+
+    # several training seeds: episodes pair within a seed (the tables key on training_seed too)
+    base = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == base_k]
+    cand = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == k]
+    table = tables_markdown(base, cand, "SmolVLA", policy_name(k))
+    return ["### In the paper's format (LIBERO appendix tables)", "", table]
+
+
 def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
-    from .sim.metaworld import suite_tasks
+    from .experiment import task_names
 
     folder.mkdir(parents=True, exist_ok=True)
-    tasks = list(suite_tasks(s.suite))
+    tasks = task_names(s)
     base_k, others = 0, [k for k in s.registers if k != 0]
     generation = data / "retovla_generation.json"
     phase_s = {
@@ -261,13 +295,7 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
         "eval": sum(r["eval"]["seconds"] for r in runs),
     }
     lines = [
-        "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
-        "",
-        f"Suite `{s.suite}` ({', '.join(tasks)}); cameras {', '.join(s.cameras)} at {s.image_size} px; "
-        f"{s.episodes_per_task} scripted demonstrations per task; {s.steps} training steps, batch {s.batch_size}; "
-        f"{s.eval_episodes} held-out episodes per task (seeds 1,000,000 + i, shared by both policies); "
-        f"training seed(s) {', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every "
-        f"{s.n_action_steps} actions.",
+        *_setup_lines(s, tasks),
         f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Time of the phases when they "
         f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min, evaluation "
         f"{phase_s['eval'] / 60:.1f} min (total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
@@ -303,6 +331,8 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
                 f"Over {len(base)} training seeds, mean success over tasks: SmolVLA {spread[0]}, "
                 f"{policy_name(k)} {spread[1]} (std over seeds)."
             )
+        if s.benchmark == "libero":
+            lines += ["", *_libero_tables(runs, base_k, k)]
         plot_success(cmp, tasks, k, folder / f"success_k{k}.png")
         lines += ["", f"![success per task](success_k{k}.png)", ""]
     if len(others) > 1:

@@ -1,0 +1,157 @@
+"""Closed-loop LIBERO evaluation of any LeRobot checkpoint, through LeRobot's own rollout loop.
+
+The protocol, written into every result file:
+- episodes per task (the paper and LeRobot: 50), episode i of a task starting from LIBERO's fixed
+  init state i: the same states for every policy, none of them used by the demo recorder;
+- replanning: `n_action_steps` actions of each predicted chunk are executed before the policy
+  predicts again (SmolVLA's LIBERO results depend strongly on it; it is read from the checkpoint
+  unless given);
+- the step limit per episode (LeRobot's `TASK_SUITE_MAX_STEPS` unless given), image size and
+  rendering (read from the checkpoint's image features; `fast_render` must match the training data);
+- the policy's sampling noise is seeded at the start of every task.
+
+The env side is LeRobot's: `FastLiberoEnv` (LeRobot's `LiberoEnv`) in a `SyncVectorEnv`, the env
+processor `LiberoProcessorStep` from LeRobot's LIBERO env config, and `eval_policy`. The same run is
+`lerobot-eval --policy.path=CKPT --env.type=libero --env.task=libero_spatial --eval.n_episodes=50`;
+this command adds the per-episode records and the protocol the tables need.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from .sim.libero import check_suite, make_env, max_steps, task_suite
+from .stats import wilson_interval
+
+EVAL_SEED = 1_000_000
+
+
+def image_size_for_policy(policy) -> int:
+    """Square image size the checkpoint was trained on (its first camera feature)."""
+    features = {k: v for k, v in policy.config.image_features.items() if "empty_camera" not in k}
+    missing = [k for k in ("observation.images.image", "observation.images.image2") if k not in features]
+    if missing:
+        raise ValueError(
+            f"The checkpoint has no LIBERO camera feature(s) {missing} (it has {sorted(features)}); "
+            "train it on a LIBERO dataset (LeRobot's layout: observation.images.image and image2)."
+        )
+    return int(features["observation.images.image"].shape[-1])
+
+
+def evaluate_libero(
+    policy,
+    preprocessor,
+    postprocessor,
+    suite: str,
+    task_ids: list[int] | None = None,
+    episodes: int = 50,
+    image_size: int | None = None,
+    fast_render: bool = False,
+    episode_length: int | None = None,
+    batch_size: int = 1,
+    seed: int = EVAL_SEED,
+    progress: bool = True,
+) -> dict:
+    """Evaluate on `episodes` init states (0..episodes-1) of each task; return per-episode records + protocol."""
+    import gymnasium as gym
+    from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+    from lerobot.scripts.lerobot_eval import eval_policy
+    from tqdm import tqdm
+
+    check_suite(suite)
+    n_tasks = len(task_suite(suite).tasks)
+    task_ids = list(range(n_tasks)) if task_ids is None else list(task_ids)
+    bad = [t for t in task_ids if not 0 <= t < n_tasks]
+    if bad:
+        raise ValueError(f"task ids {bad} are not in {suite} (0..{n_tasks - 1}).")
+    if not 1 <= episodes <= 50:
+        raise ValueError(f"LIBERO has 50 init states per task; episodes must be 1..50, got {episodes}.")
+    if episodes % batch_size:
+        raise ValueError(f"episodes ({episodes}) must be a multiple of batch_size ({batch_size}).")
+    image_size = image_size or image_size_for_policy(policy)
+    episode_length = episode_length or max_steps(suite)
+    env_pre, env_post = LiberoEnvConfig(task=suite).get_env_processors()
+    records, languages, started = [], {}, time.perf_counter()
+    for task_id in tqdm(task_ids, desc=f"{suite} tasks", unit="task", disable=not progress):
+        factories = [
+            lambda i=i, t=task_id: make_env(
+                suite,
+                t,
+                image_size=image_size,
+                init_states=True,
+                episode_index=i,
+                fast_render=fast_render,
+                episode_length=episode_length,
+            )
+            for i in range(batch_size)
+        ]
+        vec = gym.vector.SyncVectorEnv(factories, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+        languages[task_id] = vec.envs[0].task_description
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            result = eval_policy(
+                env=vec,
+                policy=policy,
+                env_preprocessor=env_pre,
+                env_postprocessor=env_post,
+                preprocessor=preprocessor,
+                postprocessor=postprocessor,
+                n_episodes=episodes,
+                start_seed=seed,
+            )
+        vec.close()
+        for ep in result["per_episode"]:
+            records.append(
+                {
+                    "suite": suite,
+                    "task_id": task_id,
+                    "init_state": int(ep["episode_ix"]),
+                    "success": bool(ep["success"]),
+                }
+            )
+    seconds = time.perf_counter() - started
+    return {
+        "suite": suite,
+        "episodes": records,
+        "languages": {str(k): v for k, v in languages.items()},
+        "tasks": summarize(records),
+        "protocol": {
+            "episodes_per_task": episodes,
+            "init_states": f"LIBERO's fixed init states 0..{episodes - 1} of each task",
+            "n_action_steps": int(policy.config.n_action_steps),
+            "chunk_size": int(policy.config.chunk_size),
+            "episode_length": episode_length,
+            "image_size": image_size,
+            "fast_render": fast_render,
+            "policy_seed": seed,
+        },
+        "seconds": seconds,
+        "episodes_per_minute": 60 * len(records) / seconds,
+    }
+
+
+def summarize(records: list[dict]) -> dict[str, dict]:
+    """Per task id: successes, episodes, rate and 95% Wilson interval."""
+    out = {}
+    for task_id in sorted({r["task_id"] for r in records}):
+        wins = [r["success"] for r in records if r["task_id"] == task_id]
+        out[str(task_id)] = {
+            "successes": sum(wins),
+            "episodes": len(wins),
+            "rate": sum(wins) / len(wins),
+            "ci95": list(wilson_interval(sum(wins), len(wins))),
+        }
+    return out
+
+
+def save(results: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(path)
+    return path

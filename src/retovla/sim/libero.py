@@ -1,0 +1,112 @@
+"""LIBERO on LeRobot's own env (`lerobot.envs.libero.LiberoEnv`), offline, with optional fast rendering.
+
+Protocol (the paper's benchmark, made explicit):
+- Suites: libero_spatial, libero_object, libero_goal, libero_10 (10 tasks each).
+- Evaluation: LIBERO's 50 fixed init states per task (`init_states=True`, episode i starts from init
+  state i), the same for every policy; episodes are cut at LeRobot's per-suite limit
+  (`TASK_SUITE_MAX_STEPS`: 280 Spatial/Object, 300 Goal, 520 LIBERO-10).
+- Training demos recorded here never use those init states: they start from LIBERO's own random
+  placement (`init_states=False`, `env.reset(seed=TRAIN_SEED_BASE + i)`), so the benchmark's init
+  states stay held out.
+- Images: LIBERO renders them rotated 180 degrees; LeRobot's `LiberoProcessorStep` rights them at
+  evaluation, and the recorder rights them before writing, as in LeRobot's LIBERO datasets.
+
+`fast_render` (off by default, so hub-trained checkpoints see LIBERO's standard images) turns off
+multisampling and reflections: about 2.4x faster on this CPU (0.19 -> 0.08 s per step with two
+128 px cameras), slightly different images. Training and evaluation must use the same setting.
+"""
+
+from __future__ import annotations
+
+from .libero_setup import configure
+
+configure()  # before hf-libero is imported: offline assets, this install's config.yaml
+
+import mujoco  # noqa: E402
+from lerobot.envs.libero import TASK_SUITE_MAX_STEPS, LiberoEnv, _get_suite  # noqa: E402
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+TRAIN_SEED_BASE = 0
+CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
+#: keys LeRobot's LIBERO datasets use for the two cameras (LeRobot's default camera_name_mapping)
+CAMERA_KEYS = {"agentview_image": "observation.images.image", "robot0_eye_in_hand_image": "observation.images.image2"}
+
+
+def check_suite(name: str) -> str:
+    if name not in SUITES:
+        raise ValueError(f"Unknown LIBERO suite {name!r}: choose one of {', '.join(SUITES)}.")
+    return name
+
+
+def task_suite(name: str):
+    """hf-libero's task suite object (10 tasks with `.language`, `.name`, `.bddl_file`)."""
+    return _get_suite(check_suite(name))
+
+
+def task_languages(suite: str) -> list[str]:
+    s = task_suite(suite)
+    return [s.get_task(i).language for i in range(len(s.tasks))]
+
+
+def max_steps(suite: str) -> int:
+    return TASK_SUITE_MAX_STEPS[check_suite(suite)]
+
+
+class FastLiberoEnv(LiberoEnv):
+    """LeRobot's `LiberoEnv`, optionally rendering without multisampling and reflections.
+
+    Reset rebuilds robosuite's model and renderer, so the settings are applied again after every reset.
+    """
+
+    def __init__(self, *args, fast_render: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.fast_render = fast_render
+
+    def reset(self, seed=None, **kwargs):
+        observation, info = super().reset(seed=seed, **kwargs)
+        if self.fast_render:
+            self._apply_fast_render()
+            observation = self._format_raw_obs(self._env.env._get_observations(force_update=True))
+        return observation, info
+
+    def _apply_fast_render(self) -> None:
+        sim = self._env.sim
+        context = sim._render_context_offscreen
+        if context is None:
+            return
+        if sim.model.vis.quality.offsamples != 0:
+            sim.model.vis.quality.offsamples = 0
+            context.gl_ctx.make_current()
+            context.con.free()
+            context._set_mujoco_context_and_buffers()
+        context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    @property
+    def problem(self):
+        """LIBERO's problem env (robosuite env with `sim`, `objects_dict`, `parsed_problem`, `check_success`)."""
+        self._ensure_env()
+        return self._env.env
+
+
+def make_env(
+    suite: str,
+    task_id: int,
+    image_size: int = 256,
+    init_states: bool = True,
+    episode_index: int = 0,
+    fast_render: bool = False,
+    episode_length: int | None = None,
+) -> FastLiberoEnv:
+    """One LIBERO task env with LeRobot's observation layout (two cameras, `pixels_agent_pos`)."""
+    return FastLiberoEnv(
+        task_suite(suite),
+        task_id,
+        suite,
+        obs_type="pixels_agent_pos",
+        observation_height=image_size,
+        observation_width=image_size,
+        init_states=init_states,
+        episode_index=episode_index,
+        episode_length=episode_length,
+        fast_render=fast_render,
+    )

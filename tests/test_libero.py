@@ -1,0 +1,193 @@
+"""LIBERO offline: setup check, env creation per suite, the scripted expert, the dataset, evaluation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from retovla.sim import libero_setup
+from retovla.sim.libero import SUITES, make_env, task_languages
+from retovla.sim.libero_demos import (
+    IMAGE_KEYS,
+    LiberoDemoSettings,
+    generate_libero_dataset,
+    generation_table,
+    policy_frame,
+)
+from retovla.sim.libero_expert import PickPlaceExpert, UnsupportedTaskError, parse_goal
+
+SMALL = 48  # px: enough for the simulator tests, quick to render
+
+
+def test_setup_is_complete_and_problems_are_named(tmp_path, monkeypatch):
+    assert libero_setup.problems() == []
+    link = libero_setup.libero_benchmark_dir() / "assets"
+    assert link.is_symlink() and not link.readlink().is_absolute()  # relative: survives moving the venv
+    assert link.resolve() == libero_setup.bundled_assets_dir().resolve()
+    # a missing asset bundle is reported with the packages to install
+    monkeypatch.setattr(libero_setup, "bundled_assets_dir", lambda: None)
+    found = libero_setup.problems()
+    assert any("libero-pro-benchmark-assets-1" in p for p in found)
+    with pytest.raises(RuntimeError, match="asset packages are not installed"):
+        libero_setup.link_assets()
+    monkeypatch.undo()
+    # an empty cache folder left by a failed download is named, with its fix
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
+    assert any("is empty" in p and "rmdir" in p for p in libero_setup.problems())
+
+
+def test_check_command_exit_codes(tmp_path):
+    ok = subprocess.run([sys.executable, "-m", "retovla.cli", "libero", "check"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "LIBERO offline: ok" in ok.stdout, ok.stderr[-2000:]
+    env = {"HOME": str(tmp_path), "PATH": "/usr/bin:/bin", "HF_HUB_OFFLINE": "1"}
+    (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "retovla.cli", "libero", "check"], capture_output=True, text=True, env=env
+    )
+    assert bad.returncode == 1 and "can not run offline" in bad.stderr and "rmdir" in bad.stderr
+
+
+def test_config_points_at_this_install(tmp_path, monkeypatch):
+    import yaml
+
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "cfg"))
+    stale = tmp_path / "cfg" / "config.yaml"
+    stale.parent.mkdir()
+    stale.write_text(yaml.safe_dump({"bddl_files": "/elsewhere/bddl_files"}))
+    path = libero_setup.write_config(libero_setup.config_dir())
+    config = yaml.safe_load(path.read_text())
+    assert config["bddl_files"] == str(libero_setup.libero_benchmark_dir() / "bddl_files")
+    assert set(config) == set(libero_setup.CONFIG_KEYS)
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_one_task_of_each_suite_builds_offline(suite):
+    env = make_env(suite, 0, image_size=SMALL, init_states=True)
+    obs, info = env.reset(seed=0)
+    assert set(obs["pixels"]) == {"image", "image2"} and obs["pixels"]["image"].shape == (SMALL, SMALL, 3)
+    assert obs["pixels"]["image"].std() > 5  # a rendered scene with meshes, not a blank frame
+    obs, _, _, _, info = env.step(np.zeros(7, dtype=np.float32))
+    assert info["is_success"] is False or info["is_success"] is np.False_
+    assert len(task_languages(suite)) == 10
+    env.close()
+
+
+def test_goal_parsing_refuses_what_is_not_one_pick_and_place():
+    assert parse_goal([["On", "akita_black_bowl_1", "plate_1"]]).relation == "on"
+    assert parse_goal([["In", "alphabet_soup_1", "basket_1_contain_region"]]).target == "basket_1_contain_region"
+    with pytest.raises(UnsupportedTaskError):
+        parse_goal([["Open", "wooden_cabinet_1_top_region"]])
+    with pytest.raises(UnsupportedTaskError):
+        parse_goal([["On", "a", "b"], ["On", "c", "d"]])
+
+
+@pytest.mark.parametrize("task_id", [0, 7])
+def test_scripted_expert_succeeds_by_libero_predicate(task_id):
+    """Task 7 (bowl on the stove) needs the grasp-side search past the stove; 0 is the plain case."""
+    env = make_env("libero_spatial", task_id, image_size=SMALL, init_states=False, fast_render=True)
+    obs, _ = env.reset(seed=0)
+    expert = PickPlaceExpert(env.problem)
+    success = False
+    for _ in range(env._max_episode_steps):
+        eef = obs["robot_state"]["eef"]
+        obs, _, _, _, info = env.step(expert.act(eef["pos"], eef["mat"]))
+        if info["is_success"]:
+            success = bool(env.problem._check_success())  # LIBERO's own predicate, asked directly
+            break
+    env.close()
+    assert success
+
+
+@pytest.fixture(scope="module")
+def libero_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("libero") / "ds"
+    settings = LiberoDemoSettings(suite="libero_spatial", task_ids=[0], episodes=1, image_size=SMALL, fast_render=True)
+    ds, report = generate_libero_dataset(root, settings, progress=False)
+    return root, ds, report
+
+
+def test_dataset_round_trips_in_lerobot_libero_layout(libero_dataset):
+    from lerobot.datasets import LeRobotDataset
+
+    root, _, report = libero_dataset
+    ds = LeRobotDataset("local/retovla_libero", root=root)
+    assert ds.num_episodes == 1 and ds.fps == 20 and ds.meta.robot_type == "panda"
+    assert ds.features["observation.state"]["shape"] == (8,) and ds.features["action"]["shape"] == (7,)
+    for key in IMAGE_KEYS:
+        assert ds.features[key]["shape"] == (SMALL, SMALL, 3)
+    item = ds[0]
+    assert item["task"] == task_languages("libero_spatial")[0]
+    assert item[IMAGE_KEYS[0]].shape == (3, SMALL, SMALL)
+    assert report.tasks[0]["successes"] == 1 and report.tasks[0]["frames"] == ds.num_frames
+    saved = json.loads((root / "retovla_generation.json").read_text())
+    assert saved["tasks"]["0"]["seeds"] == report.tasks[0]["seeds"]
+    assert "| 0 | pick up the black bowl" in generation_table(saved)
+
+
+def test_recorded_frame_is_what_lerobot_eval_feeds_the_policy():
+    """policy_frame == preprocess_observation + LiberoProcessorStep: rotated upright, 8-D state."""
+    env = make_env("libero_spatial", 0, image_size=SMALL, init_states=True)
+    obs, _ = env.reset(seed=0)
+    frame = policy_frame(obs)
+    env.close()
+    np.testing.assert_array_equal(frame["observation.images.image"], obs["pixels"]["image"][::-1, ::-1])
+    np.testing.assert_array_equal(frame["observation.images.image2"], obs["pixels"]["image2"][::-1, ::-1])
+    state = frame["observation.state"]
+    np.testing.assert_allclose(state[:3], obs["robot_state"]["eef"]["pos"], rtol=1e-6)
+    np.testing.assert_allclose(state[6:], obs["robot_state"]["gripper"]["qpos"], rtol=1e-6)
+    assert np.linalg.norm(state[3:6]) > 1.0  # gripper pointing down: an axis-angle of about pi
+
+
+def test_generation_refuses_bad_input(tmp_path, libero_dataset):
+    root, _, _ = libero_dataset
+    with pytest.raises(FileExistsError, match="choose a new folder"):
+        generate_libero_dataset(root, LiberoDemoSettings(task_ids=[0], episodes=1), progress=False)
+    with pytest.raises(ValueError, match=r"task ids \[12\] are not in libero_spatial"):
+        generate_libero_dataset(tmp_path / "x", LiberoDemoSettings(task_ids=[12], episodes=1), progress=False)
+    with pytest.raises(ValueError, match="Unknown LIBERO suite"):
+        generate_libero_dataset(tmp_path / "y", LiberoDemoSettings(suite="libero_99"), progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny_vlm, tmp_path):
+    """lerobot-train on the recorded demos -> checkpoint -> `retovla libero evaluate` -> tables."""
+    from conftest import train_policy
+    from retovla.libero_tables import tables_markdown
+    from retovla.training import lerobot_train_command, run_lerobot_train
+
+    root, _, _ = libero_dataset
+    args = lerobot_train_command(
+        root, tmp_path / "out", train_policy(tiny_vlm, chunk=4), repo_id="local/retovla_libero", steps=2, batch_size=2
+    )
+    ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
+    out = tmp_path / "eval.json"
+    cmd = [sys.executable, "-m", "retovla.cli", "libero", "evaluate", str(ckpt), "--tasks", "0", "--episodes", "2"]
+    cmd += ["--episode-length", "6", "--fast-render", "--n-action-steps", "2", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads(out.read_text())
+    assert [(r["task_id"], r["init_state"]) for r in results["episodes"]] == [(0, 0), (0, 1)]
+    protocol = results["protocol"]
+    assert protocol["n_action_steps"] == 2 and protocol["episode_length"] == 6 and protocol["image_size"] == SMALL
+    assert "| **MSR** |" in tables_markdown([results], [results])
+    bad = subprocess.run([*cmd[:6], "--episodes", "51"], capture_output=True, text=True)
+    assert bad.returncode == 1 and "50 init states per task" in bad.stderr
+
+
+def test_main_job_libero_preset_end_to_end(tmp_path):
+    """`retovla run --preset libero-minimal`: demos, both trainings, evaluation, the paper-format tables."""
+    from retovla.experiment import preset, run_experiment
+
+    settings = preset("libero-minimal")
+    report = run_experiment(settings, tmp_path, command="retovla run --preset libero-minimal")
+    text = report.read_text()
+    assert "# SmolVLA vs RetoVLA on libero_spatial" in text and "| libero_spatial/0 |" in text
+    assert "### In the paper's format (LIBERO appendix tables)" in text and "| LIBERO-Spatial |" in text
+    results = json.loads((tmp_path / "eval" / "seed0" / "k2.json").read_text())
+    assert results["protocol"]["init_states"].startswith("LIBERO's fixed init states 0..0")
+    assert [(e["task"], e["seed"]) for e in results["episodes"]] == [("libero_spatial/0", 0)]
