@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,10 +88,10 @@ def test_goal_parsing_refuses_what_is_not_one_pick_and_place():
         parse_goal([["On", "a", "b"], ["On", "c", "d"]])
 
 
-@pytest.mark.parametrize("task_id", [0, 7])
-def test_scripted_expert_succeeds_by_libero_predicate(task_id):
-    """Task 7 (bowl on the stove) needs the grasp-side search past the stove; 0 is the plain case."""
-    env = make_env("libero_spatial", task_id, image_size=SMALL, init_states=False, fast_render=True)
+@pytest.mark.parametrize(("suite", "task_id"), [("libero_spatial", 0), ("libero_spatial", 7), ("libero_object", 2)])
+def test_scripted_expert_succeeds_by_libero_predicate(suite, task_id):
+    """Spatial 7 (bowl on the stove) needs the grasp-side search; object 2 is a bottle into the basket (In)."""
+    env = make_env(suite, task_id, image_size=SMALL, init_states=False, fast_render=True)
     obs, _ = env.reset(seed=0)
     expert = PickPlaceExpert(env.problem)
     success = False
@@ -101,6 +103,14 @@ def test_scripted_expert_succeeds_by_libero_predicate(task_id):
             break
     env.close()
     assert success
+
+
+def test_expert_refuses_a_goal_it_can_not_do_honestly():
+    env = make_env("libero_goal", 0, image_size=SMALL, init_states=False)  # "open the middle drawer"
+    env.reset(seed=0)
+    with pytest.raises(UnsupportedTaskError, match="not one"):
+        PickPlaceExpert(env.problem)
+    env.close()
 
 
 @pytest.fixture(scope="module")
@@ -177,6 +187,17 @@ def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny
     assert "| **MSR** |" in tables_markdown([results], [results])
     bad = subprocess.run([*cmd[:6], "--episodes", "51"], capture_output=True, text=True)
     assert bad.returncode == 1 and "50 init states per task" in bad.stderr
+    # plain lerobot-eval finds the plugin and runs LIBERO offline on the bundled assets (no LIBERO_CONFIG_PATH)
+    lerobot_eval = Path(sys.executable).with_name("lerobot-eval")
+    env = {k: v for k, v in os.environ.items() if k != "LIBERO_CONFIG_PATH"}
+    run = [str(lerobot_eval), f"--policy.path={ckpt}", "--env.type=libero", "--env.task=libero_spatial"]
+    run += ["--env.task_ids=[0]", "--env.episode_length=4", f"--env.observation_height={SMALL}"]
+    run += [f"--env.observation_width={SMALL}", "--eval.n_episodes=1", "--eval.batch_size=1"]
+    run += ["--policy.device=cpu", f"--output_dir={tmp_path / 'lerobot_eval'}"]
+    done = subprocess.run(run, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    info = json.loads((tmp_path / "lerobot_eval" / "eval_info.json").read_text())
+    assert "libero_spatial" in json.dumps(info)
 
 
 def test_main_job_libero_preset_end_to_end(tmp_path):

@@ -23,6 +23,7 @@ def _check(args: argparse.Namespace) -> None:
 
     if args.fix:
         print(f"assets: {libero_setup.link_assets()} -> {libero_setup.bundled_assets_dir()}")
+        libero_setup.install_robosuite_macros()
     found = libero_setup.problems()
     if found:
         raise RuntimeError("LIBERO can not run offline here:\n  - " + "\n  - ".join(found))
@@ -105,7 +106,11 @@ def add_libero_parser(sub) -> None:
     lsub = top.add_subparsers(dest="libero_command", required=True)
 
     p = lsub.add_parser("check", help="say what stops LIBERO from running offline here (exit 1 if anything)")
-    p.add_argument("--fix", action="store_true", help="link hf-libero's assets folder to the bundled assets first")
+    p.add_argument(
+        "--fix",
+        action="store_true",
+        help="first link hf-libero's assets folder to the bundled assets (and run robosuite's setup_macros step)",
+    )
     p.add_argument("--build", action="store_true", help="also build and reset task 0 of every suite")
     p.set_defaults(func=_check)
 

@@ -70,13 +70,13 @@ class ExperimentSettings:
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000},
-    # LIBERO-Spatial, all 10 tasks: 4 scripted demos per task at 64 px, evaluation on init states 0-1
+    # LIBERO-Spatial, all 10 tasks: 10 scripted demos per task at 64 px, evaluation on init states 0-1
     "libero": {
         "benchmark": "libero",
         "suite": "libero_spatial",
-        "episodes_per_task": 4,
+        "episodes_per_task": 10,
         "action_noise": 0.0,
-        "steps": 1500,
+        "steps": 2000,
         "eval_episodes": 2,
         "eval_episode_length": 280,
     },

@@ -100,24 +100,41 @@ class PickPlaceExpert:
         raise UnsupportedTaskError(f"no body or site named {name}")
 
     def _geom_extent(self, name: str) -> tuple[float, float, float]:
-        """(max horizontal radius, top z, bottom z) of a body's collision geoms, world frame."""
+        """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame.
+
+        Each geom's bounding box (`geom_aabb`, in the geom's frame) is turned into world extents with
+        the geom's rotation, so a box lying flat and a standing bottle both get their true height.
+        """
         model, data = self.env.sim.model._model, self.env.sim.data._data
         root = self._body_id(name)
         radius, top, bottom = 0.0, -np.inf, np.inf
         centre = data.xpos[root]
         for g in range(model.ngeom):
-            body = model.geom_bodyid[g]
-            while body not in (0, root):
-                body = model.body_parentid[body]
-            if body != root:
+            if not self._owned_by(g, name) or model.geom_contype[g] == 0:
                 continue
-            half = float(np.max(model.geom_size[g])) if model.geom_type[g] != 7 else 0.0
-            pos = data.geom_xpos[g]
-            radius = max(radius, float(np.linalg.norm(pos[:2] - centre[:2])))
-            top, bottom = max(top, pos[2] + half), min(bottom, pos[2] - half)
+            rotation = data.geom_xmat[g].reshape(3, 3)
+            local_centre, half = model.geom_aabb[g][:3], model.geom_aabb[g][3:]
+            world_centre = data.geom_xpos[g] + rotation @ local_centre
+            extent = np.abs(rotation) @ half  # world-axis half extents of the rotated box
+            radius = max(radius, float(np.linalg.norm(world_centre[:2] - centre[:2])))  # a bowl: its rim
+            top = max(top, float(world_centre[2] + extent[2]))
+            bottom = min(bottom, float(world_centre[2] - extent[2]))
         if not np.isfinite(top):
             top = bottom = float(centre[2])
-        return radius, float(top), float(bottom)
+        return radius, top, bottom
+
+    def _spans(self, name: str) -> tuple[float, float]:
+        """World x and y spans (m) of a body's collision geoms' bounding boxes."""
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        low, high = np.full(2, np.inf), np.full(2, -np.inf)
+        for g in range(model.ngeom):
+            if not self._owned_by(g, name) or model.geom_contype[g] == 0:
+                continue
+            rotation = data.geom_xmat[g].reshape(3, 3)
+            centre = data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3]
+            extent = np.abs(rotation) @ model.geom_aabb[g][3:]
+            low, high = np.minimum(low, centre[:2] - extent[:2]), np.maximum(high, centre[:2] + extent[:2])
+        return float(high[0] - low[0]), float(high[1] - low[1])
 
     # --- plan ----------------------------------------------------------------------------------------
     def _owned_by(self, geom: int, name: str) -> bool:
@@ -162,7 +179,7 @@ class PickPlaceExpert:
     def _grasp(self) -> tuple[np.ndarray, float]:
         """(eef grasp point (3,), finger angle in the xy plane): the free side with the most room."""
         obj = self.position(self.goal.obj)
-        radius, top, _ = self._geom_extent(self.goal.obj)
+        radius, top, bottom = self._geom_extent(self.goal.obj)
         if "bowl" in self.goal.obj:
             # rim grasp: on a side where the rim runs across the fingers; fingertips (1 cm below the eef) 2 cm in
             r = radius - 0.004
@@ -170,8 +187,13 @@ class PickPlaceExpert:
                 (np.array([obj[0] + sx * r, obj[1], top - 0.012]), 0.0) for sx in (-1.0, 1.0)
             ]
         else:
-            point = np.array([obj[0], obj[1], max(top - 0.03, obj[2])])
-            candidates = [(point, np.pi / 2), (point, 0.0)]
+            # 3 cm below the top, but the fingertips (1 cm below the eef) 1 cm clear of the table under a flat object
+            point = np.array([obj[0], obj[1], max(top - 0.03, bottom + 0.02)])
+            # the fingers close along the object's narrower side (world x or y span of its collision boxes)
+            span_x, span_y = self._spans(self.goal.obj)
+            narrow = 0.0 if span_x < span_y else np.pi / 2
+            other = np.pi / 2 - narrow
+            return min([(point, narrow), (point, other)], key=lambda c: (self._blocked(*c), c[1] != narrow))
         return min(candidates, key=lambda c: (self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2))
 
     def _make_plan(self) -> list[Waypoint]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import shutil
 from pathlib import Path
 
 #: Asset folders the LIBERO suites load meshes from (checked for presence and content).
@@ -86,6 +87,24 @@ def link_assets() -> Path:
         )
     link.symlink_to(target, target_is_directory=True)
     return link
+
+
+def install_robosuite_macros() -> Path | None:
+    """robosuite's own setup step (`scripts/setup_macros.py`): copy macros.py to macros_private.py.
+
+    Without it every import of robosuite prints three warnings. Returns the file, or None when robosuite
+    is missing or its folder is read-only.
+    """
+    root = _package_dir("robosuite")
+    if root is None:
+        return None
+    private = root / "macros_private.py"
+    if not private.is_file():
+        try:
+            shutil.copyfile(root / "macros.py", private)
+        except OSError:
+            return None
+    return private
 
 
 def config_dir() -> Path:
