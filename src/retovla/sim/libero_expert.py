@@ -7,15 +7,18 @@ their poses come from `sim.data.body_xpos`, and success is LIBERO's own predicat
 goals at once) are refused with `UnsupportedTaskError`, so no demonstration is faked.
 
 Control: OSC_POSE deltas at 20 Hz, a[0:3] = position (the controller moves at most 0.05 m per unit),
-a[3:6] = axis-angle (kept 0: the gripper stays pointing down), a[6] = gripper (-1 open, +1 close).
-a[5] turns the hand about z so the fingers close along the chosen direction. The plan is a list of
-waypoints (above the grasp, down, close, lift, above the target, down, open, up), each followed with a
-clipped proportional step until the end effector is within tolerance; an object lost on the way is
-grasped again from where it fell (twice at most).
+a[3:6] = world-frame axis-angle (a[3:5] keep the hand pointing straight down, a[5] turns it about z
+so the fingers close along the chosen direction), a[6] = gripper (-1 open, +1 close). The plan is a
+list of waypoints (above the grasp, down, close, a slow first lift, up, above the target, down, open,
+up), each followed with a clipped proportional step until the end effector is within tolerance;
+while carrying, the object (not the hand) is aimed at the target; an object lost on the way is
+grasped again from where it lies (twice at most).
 
-Grasps: the Panda's fingers close along the world y axis in LIBERO's start pose. A bowl is taken by
-its rim at the point on the +y or -y side (there the wall runs across the fingers), whichever side is
-farther from the other objects; any other object by its centre, a little below its top.
+Grasps: candidates are scored by ray casts over the fingertips' and the hand's footprint (a finger or
+the palm landing on other geometry disqualifies a candidate). A bowl is taken by its rim, on one of
+its four sides (there the wall runs across the fingers), preferring the side farther from other
+objects; any other object at its centre, 3 cm below its top (never so low that the fingertips touch
+the table), with the fingers across its narrower side (world x/y span of its collision boxes).
 """
 
 from __future__ import annotations
