@@ -226,7 +226,7 @@ PAPER_SCALE = """\
 |---|---|---|
 | VLM | tiny random SmolVLM (offline), trained whole | SmolVLM2-500M, 16 layers, from `lerobot/smolvla_base` |
 | policy size | ~0.5M parameters | 450M (SmolVLA) + 4.3M registers (K=2, last layer) |
-| data | {episodes} scripted Meta-World episodes, {size} px | LIBERO demonstrations, 512 px (padded) |
+| data | {episodes} scripted {benchmark} episodes, {size} px | LIBERO demonstrations, 512 px (padded) |
 | training | {steps} steps, batch {batch} | 100k steps, batch 64 |
 | evaluation | {eval} held-out episodes per task, {seeds} seed(s) | 50 trials per task |
 
@@ -237,14 +237,15 @@ front of `lerobot-train` for several GPUs):
 ```bash
 lerobot-train --policy.type=retovla --policy.pretrained_path=lerobot/smolvla_base \\
   --policy.num_register_tokens=2 --policy.register_layers=last --policy.push_to_hub=false \\
-  --dataset.repo_id=<a LIBERO LeRobotDataset> --batch_size=64 --steps=100000 \\
+  --dataset.repo_id=lerobot/libero --batch_size=64 --steps=100000 \\
   --policy.device=cuda --output_dir=outputs/retovla_k2
 lerobot-eval --policy.path=outputs/retovla_k2/checkpoints/last/pretrained_model \\
   --env.type=libero --env.task=libero_spatial --eval.n_episodes=50 --policy.device=cuda
 ```
 
 This project's own job on a GPU: `retovla run --preset stats --device cuda` (add `--gpus N` for
-accelerate's multi-GPU launch).
+accelerate's multi-GPU launch); the LIBERO recipe with the paper-format tables is in the README
+("Paper scale on GPUs").
 """
 
 
@@ -356,6 +357,7 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
     lines.append(
         PAPER_SCALE.format(
             episodes=n_demo,
+            benchmark="LIBERO" if s.benchmark == "libero" else "Meta-World",
             size=s.image_size,
             steps=s.steps,
             batch=s.batch_size,
