@@ -212,3 +212,19 @@ def test_main_job_libero_preset_end_to_end(tmp_path):
     results = json.loads((tmp_path / "eval" / "seed0" / "k2.json").read_text())
     assert results["protocol"]["init_states"].startswith("LIBERO's fixed init states 0..0")
     assert [(e["task"], e["seed"]) for e in results["episodes"]] == [("libero_spatial/0", 0)]
+
+
+def test_two_envs_in_one_process_each_render_their_own_scene():
+    """robosuite renders into the current GL context; FastLiberoEnv makes its own current before each step."""
+    a = make_env("libero_spatial", 0, image_size=SMALL, init_states=True)
+    b = make_env("libero_object", 0, image_size=SMALL, init_states=True)
+    first, _ = a.reset(seed=0)
+    other, _ = b.reset(seed=0)  # b's context is now the current one
+    zero = np.zeros(7, dtype=np.float32)
+    after, *_ = a.step(zero)
+    a_img, b_img = first["pixels"]["image"].astype(float), other["pixels"]["image"].astype(float)
+    after_img = after["pixels"]["image"].astype(float)
+    assert np.abs(after_img - a_img).mean() < np.abs(after_img - b_img).mean() / 4  # still a's scene
+    assert after_img.std() > 5
+    a.close()
+    b.close()

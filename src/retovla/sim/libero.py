@@ -56,13 +56,26 @@ class FastLiberoEnv(LiberoEnv):
     """LeRobot's `LiberoEnv`, optionally rendering without multisampling and reflections.
 
     Reset rebuilds robosuite's model and renderer, so the settings are applied again after every reset.
+    Each step first makes the env's own GL context current, so several envs in one process render correctly.
     """
 
     def __init__(self, *args, fast_render: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.fast_render = fast_render
 
+    def _make_current(self) -> None:
+        """Make this env's GL context current: robosuite renders into whichever context is current, so
+        with several envs in one process (a SyncVectorEnv) each would otherwise render into the last one made."""
+        context = None if self._env is None else self._env.sim._render_context_offscreen
+        if context is not None:
+            context.gl_ctx.make_current()
+
+    def step(self, action):
+        self._make_current()
+        return super().step(action)
+
     def reset(self, seed=None, **kwargs):
+        self._make_current()
         observation, info = super().reset(seed=seed, **kwargs)
         if self.fast_render:
             self._apply_fast_render()
