@@ -179,3 +179,58 @@ def test_analysis_plots(tiny_vlm, tmp_path):
     assert all(p.stat().st_size > 5000 for p in paths)
     base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False))
     assert [p.name for p in plot_analysis(base, tmp_path / "base")] == ["masses.png"]
+
+
+def test_patch_maps_split_the_image_mass_by_camera(tiny_vlm):
+    """Two cameras: each camera's map covers its own 16 patches, and the maps sum to each frame's M_img."""
+    from retovla.analysis.attention import patch_attention, sample_masses
+
+    torch.manual_seed(0)
+    policy = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm, cameras=2), register_layers="all"))
+    batch = make_batch(batch_size=3, cameras=2)
+    with capture_cross_attention(policy) as records:
+        policy.forward(batch)
+    camera = records[0]["camera_index"]
+    assert (camera == 0).sum() == 16 and (camera == 1).sum() == 16 and (camera[:16] == 0).all()
+    maps = patch_attention(records)
+    assert [m.shape for m in maps] == [(3, 16), (3, 16)]
+    per_frame = sample_masses(records)
+    assert torch.allclose(maps[0].sum(1) + maps[1].sum(1), per_frame["M_img"], atol=1e-5)
+    assert torch.allclose(per_frame["M_reg"] + per_frame["M_img"] + per_frame["M_rest"], torch.ones(3), atol=1e-5)
+    assert per_frame["M_img"].mean().item() == pytest.approx(attention_masses(records)["M_img"], abs=1e-6)
+    # the frames differ, so their masses do: per-frame values are not a broadcast of the batch mean
+    assert per_frame["M_img"].std() > 0
+
+
+def test_difference_maps_and_top_patches():
+    from retovla.analysis.maps import difference_maps, grid_side
+
+    base = {"cam": {"grid": 2, "mean": [0.1, 0.2, 0.3, 0.4]}}
+    reto = {"cam": {"grid": 2, "mean": [0.15, 0.1, 0.3, 0.5]}}
+    diff = difference_maps(reto, base, top=3)["cam"]
+    assert diff["difference"] == pytest.approx([0.05, -0.1, 0.0, 0.1])
+    # only patches that gained attention, largest first, with their grid position
+    assert [(p["patch"], p["row"], p["col"]) for p in diff["top_patches"]] == [(3, 1, 1), (0, 0, 0)]
+    assert grid_side(16) == 4 and grid_side(12) is None
+    with pytest.raises(ValueError, match="different patch grids"):
+        difference_maps({"cam": {"grid": 3, "mean": [0.0] * 9}}, base)
+
+
+def test_delta_image_mass_per_episode():
+    """Delta M_img = M_img(baseline) - M_img(RetoVLA), per frame and averaged per episode."""
+    from retovla.analysis.run import compare_with_baseline
+
+    def result(m_img):
+        return {
+            "masses": {"M_img": sum(m_img) / len(m_img), "layers": {3: {"M_img": sum(m_img) / len(m_img)}}},
+            "per_frame": {"M_img": m_img},
+            "maps": {"cam": {"grid": 1, "mean": [sum(m_img) / len(m_img)]}},
+        }
+
+    base, reto = result([0.6, 0.6, 0.5, 0.5, 0.4]), result([0.5, 0.55, 0.55, 0.45, 0.3])
+    c = compare_with_baseline(reto, base, episode_index=[0, 0, 1, 1, 2])
+    assert c["per_frame"] == pytest.approx([0.1, 0.05, -0.05, 0.05, 0.1])
+    assert [(e["episode"], e["frames"]) for e in c["per_episode"]] == [(0, 2), (1, 2), (2, 1)]
+    assert [e["delta_M_img"] for e in c["per_episode"]] == pytest.approx([0.075, 0.0, 0.1])
+    assert c["episodes_positive"] == 2 and c["delta_M_img"] == pytest.approx(0.05)
+    assert c["layers"][3] == pytest.approx(0.05) and 0 < c["wilcoxon_p"] <= 1

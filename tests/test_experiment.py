@@ -122,3 +122,51 @@ def test_cli_registers_flag_needs_the_baseline(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--preset", "minimal", "--registers", "2,4"])
     assert "--registers must list K=0" in capsys.readouterr().err
+
+
+def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
+    """`retovla analyze` on the main job's two checkpoints: every analysis, plot and the report."""
+    from retovla.cli import main
+    from retovla.experiment import build_data
+
+    settings, out, _ = minimal_run
+    ckpt = out / "train" / "seed0" / "k{}" / "lerobot" / "checkpoints" / "last" / "pretrained_model"
+    data = build_data(settings, out)
+    folder = tmp_path / "analysis"
+    main(
+        [
+            "analyze",
+            str(ckpt).format(2),
+            "--dataset",
+            str(data),
+            "--baseline",
+            str(ckpt).format(0),
+            "--frames",
+            "6",
+            "--rollouts",
+            "1",
+            "--suite",
+            "button-press-topdown-v3",
+            "--episode-length",
+            "10",
+            "--out",
+            str(folder),
+        ]
+    )
+    result = json.loads((folder / "analysis.json").read_text())
+    for png in ("masses.png", "gate_sweep.png", "outcome.png", "maps.png", "delta_m_img.png", "noise_success.png"):
+        assert (folder / png).stat().st_size > 5000, png
+    text = (folder / "report.md").read_text()
+    for needed in ("## Attention mass", "A closed gate is not the baseline", "-> noise", "ΔM_img", "maps.png"):
+        assert needed in text, needed
+    assert result["frames"] == 6 and len(result["per_frame"]["M_img"]) == 6
+    assert result["baseline"]["masses"]["M_reg"] == 0.0 and result["masses"]["M_reg"] > 0
+    assert result["comparison"]["delta_M_img"] == pytest.approx(
+        result["baseline"]["masses"]["M_img"] - result["masses"]["M_img"]
+    )
+    assert result["noise_rollouts"]["episodes"] == 1 and len(result["rollouts"]["paired_delta_M_img"]) == 1
+    # the clean rollouts are the main job's held-out episodes: same seeds, same outcomes
+    evaluated = json.loads((out / "eval" / "seed0" / "k2.json").read_text())["episodes"][:1]
+    assert [(e["seed"], e["success"]) for e in result["rollouts"]["episodes"]] == [
+        (e["seed"], e["success"]) for e in evaluated
+    ]

@@ -49,8 +49,9 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
     #: Analysis hook (None = off, no cost): called as recorder(layer, mask, query, keys, values,
     #: num_registers) at every expert cross-attention, after the registers are appended.
     attention_recorder: Callable | None = None
-    #: Prefix positions that hold image tokens (L_prefix bool), set with the prefix when recording.
-    prefix_image_mask: Tensor | None = None
+    #: Camera of each prefix position (L_prefix long: camera index in `config.image_features` order,
+    #: -1 for language, state and special tokens), set with the prefix when recording.
+    prefix_camera_index: Tensor | None = None
     _image_features: list[Tensor] | None = None  # collects P while a prefix is embedded
     _cross: tuple[int, int, tuple[Tensor, Tensor] | None] | None = None
 
@@ -139,7 +140,7 @@ class RetoVLAFlowMatching(VLAFlowMatching):
         finally:
             vlm._image_features = None
         if vlm.attention_recorder is not None:
-            vlm.prefix_image_mask = self._image_positions(features, prefix[0].shape[1])
+            vlm.prefix_camera_index = self._image_positions(features, prefix[0].shape[1])
         if self.spatial_aggregator is None:
             vlm.register_kv = None
             return prefix
@@ -149,15 +150,15 @@ class RetoVLAFlowMatching(VLAFlowMatching):
         return prefix
 
     def _image_positions(self, features: list[Tensor], prefix_len: int) -> Tensor:
-        """L_prefix bool: which prefix tokens are image patches (LeRobot 0.6.1's layout: per camera
-        [2 start tokens] + N_img patches + [1 end token] with add_image_special_tokens, then language, state)."""
-        mask = torch.zeros(prefix_len, dtype=torch.bool)
+        """L_prefix long: the camera of each image-patch token, -1 elsewhere (LeRobot 0.6.1's layout: per
+        camera [2 start tokens] + N_img patches + [1 end token] with add_image_special_tokens, then language, state)."""
+        index = torch.full((prefix_len,), -1, dtype=torch.long)
         start = 0
-        for f in features:
+        for camera, f in enumerate(features):
             start += 2 if self.add_image_special_tokens else 0
-            mask[start : start + f.shape[1]] = True
+            index[start : start + f.shape[1]] = camera
             start += f.shape[1] + (1 if self.add_image_special_tokens else 0)
-        return mask
+        return index
 
 
 class RetoVLAPolicy(SmolVLAPolicy):

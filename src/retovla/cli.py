@@ -129,16 +129,25 @@ def _run(args: argparse.Namespace) -> None:
 def _analyze(args: argparse.Namespace) -> None:
     import json
 
-    from .analysis.plots import plot_analysis
     from .analysis.run import analyze_checkpoint
 
-    result = analyze_checkpoint(
-        args.checkpoint, args.dataset, args.frames, args.out, args.rollouts, args.suite, args.episode_length
+    result, _ = analyze_checkpoint(
+        args.checkpoint,
+        args.dataset,
+        args.frames,
+        args.out,
+        baseline=args.baseline,
+        rollouts=args.rollouts,
+        suite=args.suite,
+        episode_length=args.episode_length,
     )
-    shown = {k: v for k, v in result.items() if k != "rollouts"}
-    print(json.dumps(shown, indent=2))
-    for path in plot_analysis(result, Path(args.out).parent):
-        print(f"plot: {path}")
+    summary = {k: result[k] for k in ("masses", "gate", "gate_sweep_action_delta", "noise_action_delta") if k in result}
+    if "comparison" in result:
+        summary["delta_M_img"] = result["comparison"]["delta_M_img"]
+    if "noise_rollouts" in result:
+        summary["noise_rollouts"] = {k: result["noise_rollouts"][k] for k in ("clean", "noise", "mcnemar")}
+    print(json.dumps(summary, indent=2))
+    print(f"report: {Path(args.out) / 'report.md'}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,20 +263,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "analyze",
-        help="register metrics of a checkpoint on dataset frames: attention masses, gate sweep, noise",
-        description="At fixed flow-matching noise and time: the expert's cross-attention mass on register, "
-        "image and other keys (M_reg, M_img; the paper's appendix), the action delta ||v - v_hat|| when sigmoid(g) "
-        "is swept over [0, 1], and when R_scene is replaced by Gaussian noise of matched statistics.",
+        help="register analyses: attention masses, gate sweep, noise, attention maps, vs a baseline",
+        description="The paper's register analyses (Fig. 4, Fig. 7, appendix) on a dataset's frames, at fixed "
+        "flow-matching noise and time: the expert's cross-attention mass on register, image and other keys (M_reg, "
+        "M_img) per layer and frame; the action delta ||v - v_hat|| when sigmoid(g) is swept over [0, 1] and when "
+        "R_scene is replaced by Gaussian noise of matched statistics; the spatial attention map of each camera. "
+        "With --baseline: Delta M_img on the same frames, per episode, and the difference maps. With --rollouts: "
+        "masses per held-out episode by outcome, and the closed-loop success with and without register noise. "
+        "Writes analysis.json, PNG plots and report.md to --out.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), RetoVLA or SmolVLA")
     p.add_argument("--dataset", required=True, help="LeRobotDataset folder whose frames are analysed")
-    p.add_argument("--frames", type=int, default=32, help="frames spread over the dataset (default: 32)")
-    p.add_argument("--out", default="analysis.json", help="results JSON (default: analysis.json)")
+    p.add_argument("--baseline", default=None, help="a K=0 / SmolVLA checkpoint to compare with (Delta M_img, maps)")
+    p.add_argument("--frames", type=int, default=64, help="frames spread over the dataset (default: 64)")
+    p.add_argument("--out", default="analysis", help="output folder (default: ./analysis)")
     p.add_argument(
         "--rollouts",
         type=int,
         default=0,
-        help="also: masses over N held-out episodes per task, split by success and failure (default: 0)",
+        help="also: N held-out Meta-World episodes per task: masses by outcome, noise in closed loop (default: 0)",
     )
     p.add_argument("--suite", default="spatial", help="with --rollouts: suite or tasks (default: spatial)")
     p.add_argument("--episode-length", type=int, default=150, help="with --rollouts: step limit (default: 150)")

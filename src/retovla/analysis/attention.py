@@ -36,20 +36,26 @@ def attention_weights(mask: Tensor, query: Tensor, keys: Tensor, num_heads: int)
 
 @contextmanager
 def capture_cross_attention(policy) -> Iterator[list[dict]]:
-    """Records the expert's cross-attention weights of every layer (and flow step) run inside the block.
+    """Records the expert's cross-attention of every layer (and flow step) run inside the block.
 
-    Each record: layer, alpha (B x H x Q x L), num_registers, image_mask (L_prefix bool).
+    Each record keeps alpha reduced over heads and queries (the sums of eq. M_reg / M_img commute
+    with that mean), so long rollouts of the full model stay small:
+      layer; key_mass (B x L): 1/(H N_q) sum_h sum_i alpha_ij; num_registers (the last K keys);
+      camera_index (L_prefix long, -1 = not an image patch); image_mask (L_prefix bool).
     """
     vlm = policy.model.vlm_with_expert
     records: list[dict] = []
 
     def recorder(layer, mask, query, keys, values, num_registers):
+        alpha = attention_weights(mask, query, keys, vlm.num_attention_heads).detach()
+        camera = vlm.prefix_camera_index
         records.append(
             {
                 "layer": layer,
-                "alpha": attention_weights(mask, query, keys, vlm.num_attention_heads).detach(),
+                "key_mass": alpha.mean(dim=(1, 2)),
                 "num_registers": num_registers,
-                "image_mask": vlm.prefix_image_mask,
+                "camera_index": camera,
+                "image_mask": camera >= 0,
             }
         )
 
@@ -60,27 +66,59 @@ def capture_cross_attention(policy) -> Iterator[list[dict]]:
         vlm.attention_recorder = None
 
 
+def _group_masses(r: dict) -> tuple[Tensor, Tensor, Tensor]:
+    """(M_reg, M_img, M_rest) of one record, each a B vector."""
+    mass, k = r["key_mass"], r["num_registers"]
+    n_vlm = mass.shape[-1] - k
+    image = r["image_mask"][:n_vlm].to(mass.device)
+    m_reg = mass[:, n_vlm:].sum(-1)
+    m_img = mass[:, :n_vlm][:, image].sum(-1)
+    m_rest = mass[:, :n_vlm][:, ~image].sum(-1)  # language, state, special and padded keys
+    return m_reg, m_img, m_rest
+
+
 def attention_masses(records: list[dict]) -> dict:
     """M_reg, M_img and the rest (language, state, padding), per layer and overall (mean over layers).
 
-    Masses are averaged over batch, heads and queries (and over flow steps when several were recorded).
+    Masses are averaged over samples, heads and queries (and over flow steps when several were
+    recorded); records of batches of different sizes are weighted by their sample count.
     """
-    per_layer: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    sums: dict[int, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    counts: dict[int, int] = defaultdict(int)
     for r in records:
-        alpha, k = r["alpha"], r["num_registers"]
-        n_vlm = alpha.shape[-1] - k
-        image = r["image_mask"][:n_vlm].to(alpha.device)
-        m_reg = alpha[..., n_vlm:].sum(-1).mean().item() if k else 0.0
-        m_img = alpha[..., :n_vlm][..., image].sum(-1).mean().item()
-        per_layer[r["layer"]]["M_reg"].append(m_reg)
-        per_layer[r["layer"]]["M_img"].append(m_img)
-        per_layer[r["layer"]]["M_rest"].append(1.0 - m_reg - m_img)
+        for name, value in zip(("M_reg", "M_img", "M_rest"), _group_masses(r), strict=True):
+            sums[r["layer"]][name] += value.sum().item()
+        counts[r["layer"]] += r["key_mass"].shape[0]
     layers = {
-        layer: {name: sum(values) / len(values) for name, values in masses.items()}
-        for layer, masses in sorted(per_layer.items())
+        layer: {name: total / counts[layer] for name, total in masses.items()} for layer, masses in sorted(sums.items())
     }
     overall = {name: sum(m[name] for m in layers.values()) / len(layers) for name in ("M_reg", "M_img", "M_rest")}
+    # with register_layers="last" most layers have no registers; M_reg over the injected ones alone:
+    injected = [m["M_reg"] for m in layers.values() if m["M_reg"] > 0]
+    overall["M_reg_injected"] = sum(injected) / len(injected) if injected else 0.0
     return {"layers": layers, **overall}
+
+
+def sample_masses(records: list[dict]) -> dict[str, Tensor]:
+    """M_reg, M_img, M_rest of each sample of the batch (B vectors), averaged over layers and flow steps.
+
+    All records must come from the same batch (one forward or one chunk's flow steps).
+    """
+    stacked = [torch.stack(group) for group in zip(*(_group_masses(r) for r in records), strict=True)]
+    return {name: values.mean(0) for name, values in zip(("M_reg", "M_img", "M_rest"), stacked, strict=True)}
+
+
+def patch_attention(records: list[dict]) -> list[Tensor]:
+    """Per camera, the attention mass on each of its image patches (B x N_img, row-major patch order),
+    averaged over layers and flow steps: the spatial attention map of Fig. 7a-b. Sums over patches to
+    that camera's share of M_img."""
+    camera = records[0]["camera_index"]
+    cameras = int(camera.max().item()) + 1
+    maps = []
+    for c in range(cameras):
+        where = (camera == c).nonzero().squeeze(1)
+        maps.append(torch.stack([r["key_mass"][:, where.to(r["key_mass"].device)] for r in records]).mean(0))
+    return maps
 
 
 # ------------------------------------------------------------------------------ interventions

@@ -1,12 +1,14 @@
-"""Plots of `retovla analyze` results: masses per layer and by outcome (Fig. 4a-b), gate sweep (Fig. 4c)."""
+"""Plots of `retovla analyze` results: masses per layer and by outcome (Fig. 4a-b), gate sweep (Fig. 4c),
+noise replacement in closed loop (Fig. 4d), spatial and difference maps (Fig. 7a-e), Delta M_img (Fig. 7f)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 
-def plot_analysis(result: dict, folder: str | Path) -> list[Path]:
-    """Write masses.png and, for RetoVLA, gate_sweep.png (and outcome.png with rollouts); return the paths."""
+def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) -> list[Path]:
+    """Write masses.png; for RetoVLA gate_sweep.png; maps.png when `images` (camera: 3 x H x W) are given;
+    with a baseline delta_m_img.png; with rollouts outcome.png and noise_success.png. Returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,6 +27,9 @@ def plot_analysis(result: dict, folder: str | Path) -> list[Path]:
         values = np.array([layers[layer][key] for layer in layers])
         ax.bar(names, values, bottom=bottom, label=label)
         bottom += values
+    if "baseline" in result:
+        base = result["baseline"]["masses"]["layers"]
+        ax.plot(names, [base[layer]["M_img"] for layer in layers], "k_", ms=28, mew=2, label="image keys, baseline")
     ax.set_xlabel("expert cross-attention layer")
     ax.set_ylabel("attention mass")
     ax.set_ylim(0, 1.05)
@@ -68,4 +73,117 @@ def plot_analysis(result: dict, folder: str | Path) -> list[Path]:
         written.append(folder / "outcome.png")
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
+    if images:
+        written += _plot_maps(result, images, folder, plt, np)
+    if "comparison" in result:
+        written.append(_plot_delta(result, folder, plt))
+    if "noise_rollouts" in result:
+        written.append(_plot_noise(result["noise_rollouts"], folder, plt))
     return written
+
+
+def _overlay(ax, image, values, side, cmap, vmin=None, vmax=None):
+    """A patch map (side x side) drawn over the image the model sees."""
+    h, w = image.shape[1:]
+    ax.imshow(image.permute(1, 2, 0).clamp(0, 1).numpy())
+    grid = [values[r * side : (r + 1) * side] for r in range(side)]
+    shown = ax.imshow(grid, cmap=cmap, alpha=0.55, extent=(0, w, h, 0), vmin=vmin, vmax=vmax, interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return shown
+
+
+def _plot_maps(result: dict, images: dict, folder: Path, plt, np) -> list[Path]:
+    """maps.png: per camera, the mean attention map of each policy over frame 0 (Fig. 7a-b); with a
+    baseline also RetoVLA minus baseline (blue: less attention; Fig. 7c-d), the most increased patches
+    boxed in green and as bars (Fig. 7e)."""
+    from matplotlib.patches import Rectangle
+
+    cameras = [k for k, m in result["maps"].items() if m["grid"] is not None and k in images]
+    if not cameras:
+        return []
+    comparison = result.get("comparison")
+    columns = 4 if comparison else 1
+    fig, axes = plt.subplots(
+        len(cameras), columns, figsize=(3.4 * columns, 3.2 * len(cameras)), squeeze=False, layout="constrained"
+    )
+    reto_name = f"RetoVLA (K={result['registers']})"
+    for row, key in zip(axes, cameras, strict=True):
+        side, image = result["maps"][key]["grid"], images[key]
+        camera = key.removeprefix("observation.images.").removeprefix("observation.")
+        if not comparison:
+            shown = _overlay(row[0], image, result["maps"][key]["mean"], side, "magma")
+            row[0].set_title(f"{camera}: {reto_name}", fontsize=9)
+            fig.colorbar(shown, ax=row[0], fraction=0.046, label="attention mass")
+            continue
+        base_map, reto_map = result["baseline"]["maps"][key]["mean"], result["maps"][key]["mean"]
+        top = max(max(base_map), max(reto_map))
+        for ax, values, name in ((row[0], base_map, "baseline (K=0)"), (row[1], reto_map, reto_name)):
+            shown = _overlay(ax, image, values, side, "magma", 0, top)
+            ax.set_title(f"{camera}: {name}", fontsize=9)
+        fig.colorbar(shown, ax=row[1], fraction=0.046, label="attention mass")
+        diff = comparison["maps"][key]
+        bound = max(abs(v) for v in diff["difference"]) or 1.0
+        shown = _overlay(row[2], image, diff["difference"], side, "RdBu_r", -bound, bound)
+        h, w = image.shape[1:]
+        for p in diff["top_patches"]:
+            row[2].add_patch(
+                Rectangle((p["col"] * w / side, p["row"] * h / side), w / side, h / side, fill=False, ec="lime", lw=2)
+            )
+        row[2].set_title(f"{camera}: RetoVLA - baseline", fontsize=9)
+        fig.colorbar(shown, ax=row[2], fraction=0.046, label="Δ attention mass")
+        labels = [f"({p['row']},{p['col']})" for p in diff["top_patches"]]
+        row[3].barh(labels[::-1], [p["increase"] for p in diff["top_patches"]][::-1], color="tab:green")
+        row[3].set_xlabel("increase in attention mass")
+        row[3].set_title("most increased patches (row, col)", fontsize=9)
+        if not labels:
+            row[3].text(0.5, 0.5, "no patch gained attention", ha="center", transform=row[3].transAxes)
+    frames = result["frames"]
+    fig.suptitle(f"Mean spatial attention over {frames} frames, drawn over frame 0", fontsize=10)
+    path = folder / "maps.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
+
+
+def _plot_delta(result: dict, folder: Path, plt) -> Path:
+    """delta_m_img.png: Delta M_img = M_img(baseline) - M_img(RetoVLA) per episode (Fig. 7f)."""
+    comparison = result["comparison"]
+    series = [("dataset frames, same observations", [e["delta_M_img"] for e in comparison["per_episode"]])]
+    paired = result.get("rollouts", {}).get("paired_delta_M_img")
+    if paired:
+        series.append(("held-out rollouts, paired by seed", [e["delta_M_img"] for e in paired]))
+    fig, axes = plt.subplots(1, len(series), figsize=(5.0 * len(series), 3.4), squeeze=False)
+    for ax, (name, values) in zip(axes[0], series, strict=True):
+        ax.hist(values, bins=min(20, max(5, len(values) // 2)), color="tab:purple", alpha=0.8)
+        ax.axvline(0, color="k", lw=1)
+        mean = sum(values) / len(values)
+        ax.axvline(mean, color="tab:red", ls="--", label=f"mean {mean:+.4f}")
+        ax.set_xlabel("ΔM_img = M_img(baseline) - M_img(RetoVLA)")
+        ax.set_ylabel("episodes")
+        ax.set_title(f"{name} ({len(values)} episodes)", fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = folder / "delta_m_img.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _plot_noise(noise: dict, folder: Path, plt) -> Path:
+    """noise_success.png: closed-loop success with and without R_scene replaced by noise (Fig. 4d)."""
+    fig, ax = plt.subplots(figsize=(4.5, 3.4))
+    for i, (key, name) in enumerate((("clean", "R_scene"), ("noise", "R_scene -> noise"))):
+        rate, (low, high) = noise[key]["rate"], noise[key]["ci95"]
+        ax.bar(i, 100 * rate, yerr=[[100 * (rate - low)], [100 * (high - rate)]], capsize=4, label=name)
+    ax.set_xticks([0, 1], ["registers", "registers -> noise"])
+    ax.set_ylabel("success rate (%), 95% Wilson CI")
+    ax.set_ylim(0, 105)
+    ax.set_title(
+        f"Closed loop, {noise['episodes']} paired episodes (McNemar p {noise['mcnemar']['pvalue']:.3f})", fontsize=9
+    )
+    fig.tight_layout()
+    path = folder / "noise_success.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

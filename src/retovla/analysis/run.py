@@ -1,94 +1,217 @@
-"""`retovla analyze`: the register metrics of a checkpoint over a LeRobot dataset's frames.
+"""`retovla analyze`: the register analyses of a checkpoint over a LeRobot dataset's frames and rollouts.
 
 For N frames spread evenly over the dataset, at fixed flow-matching noise and time (seeded):
-attention masses M_reg / M_img / rest per layer and overall (Fig. 4a-b), the gate sweep's action
-delta for sigmoid(g) in [0, 1] (Fig. 4c), and the action delta when R_scene is replaced by Gaussian
-noise of matched statistics (Fig. 4d). Results as JSON.
+attention masses M_reg / M_img / rest per layer and overall, per frame (Fig. 4a-b), the spatial
+attention map of every camera (Fig. 7a-b), the gate sweep's action delta for sigmoid(g) in [0, 1]
+(Fig. 4c), and the action delta when R_scene is replaced by Gaussian noise of matched statistics
+(Fig. 4d). With a baseline checkpoint: Delta M_img on the same frames, overall, per layer and per
+episode (Fig. 7f), and the difference maps with the most increased patches (Fig. 7c-e). With
+rollouts: masses per held-out episode split by outcome, paired Delta M_img per episode, and the
+closed-loop success rate with R_scene replaced by noise against without (Fig. 4d).
 """
 
 from __future__ import annotations
 
 import json
+from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from .attention import (
     action_delta,
     attention_masses,
     capture_cross_attention,
     gate_override,
+    patch_attention,
     register_noise,
+    sample_masses,
     velocity,
     without_registers,
 )
+from .maps import difference_maps, mean_maps, model_view
 
 GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
+FLOW_TIME = 0.5
 
 
-def dataset_batch(dataset_root: str | Path, preprocessor, frames: int, repo_id: str = "local/retovla_metaworld"):
-    """N frames spread over the dataset, preprocessed as in training (with their action chunks)."""
+def dataset_frames(dataset_root: str | Path, frames: int, repo_id: str = "local/retovla_metaworld") -> dict:
+    """N raw frames spread evenly over a LeRobotDataset: observation.* tensors, task, episode_index."""
     from lerobot.datasets import LeRobotDataset
 
+    if frames < 1:
+        raise ValueError(f"--frames must be at least 1; got {frames}.")
     ds = LeRobotDataset(repo_id, root=dataset_root)
-    index = torch.linspace(0, len(ds) - 1, frames).long().tolist()
+    index = sorted(set(torch.linspace(0, len(ds) - 1, frames).long().tolist()))
     items = [ds[i] for i in index]
-    keys = [k for k in items[0] if k.startswith("observation.")]
-    raw = {k: torch.stack([it[k] for it in items]) for k in keys}
+    raw = {k: torch.stack([it[k] for it in items]) for k in items[0] if k.startswith("observation.")}
     raw["task"] = [it["task"] for it in items]
-    return preprocessor(raw)
+    raw["episode_index"] = [int(it["episode_index"]) for it in items]
+    return raw
 
 
-def analyze(policy, batch: dict, seed: int = 0) -> dict:
-    """Masses, gate sweep and noise replacement for one preprocessed observation batch."""
+def _chunks(batch: dict, size: int) -> Iterator[dict]:
+    n = batch["observation.state"].shape[0]
+    for start in range(0, n, size):
+        yield {k: v[start : start + size] if isinstance(v, Tensor | list) else v for k, v in batch.items()}
+
+
+def _velocity(policy, batch: dict, noise: Tensor, time: Tensor, size: int) -> Tensor:
+    parts = [
+        velocity(policy, part, noise[i : i + size], time[i : i + size])
+        for i, part in zip(range(0, noise.shape[0], size), _chunks(batch, size), strict=True)
+    ]
+    return torch.cat(parts)
+
+
+def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16) -> dict:
+    """Masses, maps, gate sweep and noise replacement for one preprocessed observation batch."""
     b = batch["observation.state"].shape[0]
     g = torch.Generator().manual_seed(seed)
     noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)
-    time = torch.full((b,), 0.5)
+    time = torch.full((b,), FLOW_TIME)
     # velocity() runs the training forward, which needs an action target; its value does not enter v_t
     batch = {**batch, "action": torch.zeros(b, policy.config.chunk_size, policy.config.action_feature.shape[0])}
-    with capture_cross_attention(policy) as records:
-        reference = velocity(policy, batch, noise, time)
-    result = {"frames": b, "time": 0.5, "masses": attention_masses(records)}
-    result["velocity_norm"] = reference.flatten(1).norm(dim=1).mean().item()  # the scale of Delta A
+    cameras = list(policy.config.image_features)
+    records, per_frame, maps, reference = [], defaultdict(list), defaultdict(list), []
+    for i, part in zip(range(0, b, batch_size), _chunks(batch, batch_size), strict=True):
+        with capture_cross_attention(policy) as part_records:
+            reference.append(velocity(policy, part, noise[i : i + batch_size], time[i : i + batch_size]))
+        records += part_records
+        for name, values in sample_masses(part_records).items():
+            per_frame[name] += values.tolist()
+        for c, m in enumerate(patch_attention(part_records)):
+            maps[cameras[c]].append(m)
+    reference = torch.cat(reference)
+    result = {
+        "frames": b,
+        "time": FLOW_TIME,
+        "masses": attention_masses(records),
+        "per_frame": dict(per_frame),
+        "maps": mean_maps({k: torch.cat(v) for k, v in maps.items()}),
+        "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),  # the scale of Delta A
+    }
     if policy.model.register_injection is None:
         return result
     result["gate"] = policy.register_gate.item()
     sweep = {}
     for value in GATE_VALUES:
-        with gate_override(policy, value):
-            sweep[value] = action_delta(reference, velocity(policy, batch, noise, time))
+        with gate_override(policy, value), capture_cross_attention(policy) as gate_records:
+            sweep[value] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
+        if value == 0.0:
+            closed = attention_masses(gate_records)
     result["gate_sweep_action_delta"] = sweep
     with register_noise(policy, scale=1.0, seed=seed):
-        result["noise_action_delta"] = action_delta(reference, velocity(policy, batch, noise, time))
+        result["noise_action_delta"] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
     with without_registers(policy):
-        result["no_registers_action_delta"] = action_delta(reference, velocity(policy, batch, noise, time))
+        result["no_registers_action_delta"] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
+    # eq. 2-3 with sigmoid(g) = 0: register logits 0, not -inf, so the registers keep mass (M_reg below)
+    # and the other weights shrink; the actions differ from those without registers.
+    result["closed_gate"] = {"M_reg": closed["M_reg"], "M_img": closed["M_img"], "action_delta": sweep[0.0]}
     return result
+
+
+def compare_with_baseline(reto: dict, baseline: dict, episode_index: list[int]) -> dict:
+    """Delta M_img = M_img(baseline) - M_img(RetoVLA) on the same frames: overall, per layer, per frame,
+    per episode (mean over its frames; Fig. 7f), with a Wilcoxon signed-rank test over episodes; and
+    the difference maps with their most increased patches (Fig. 7c-e)."""
+    from scipy import stats
+
+    per_frame = [bm - rm for bm, rm in zip(baseline["per_frame"]["M_img"], reto["per_frame"]["M_img"], strict=True)]
+    by_episode: dict[int, list[float]] = defaultdict(list)
+    for episode, delta in zip(episode_index, per_frame, strict=True):
+        by_episode[episode].append(delta)
+    per_episode = [{"episode": e, "frames": len(d), "delta_M_img": sum(d) / len(d)} for e, d in by_episode.items()]
+    deltas = [e["delta_M_img"] for e in per_episode]
+    test = stats.wilcoxon(deltas) if len(deltas) >= 2 and any(deltas) else None
+    return {
+        "delta_M_img": baseline["masses"]["M_img"] - reto["masses"]["M_img"],
+        "layers": {
+            layer: baseline["masses"]["layers"][layer]["M_img"] - m["M_img"]
+            for layer, m in reto["masses"]["layers"].items()
+            if layer in baseline["masses"]["layers"]
+        },
+        "per_frame": per_frame,
+        "per_episode": per_episode,
+        "episodes_positive": sum(d > 0 for d in deltas),
+        "wilcoxon_p": None if test is None else float(test.pvalue),
+        "maps": difference_maps(reto["maps"], baseline["maps"]),
+    }
+
+
+def load_for_analysis(checkpoint: str | Path, device: str = "cpu"):
+    """(policy, pre, post) of a RetoVLA checkpoint, or of a plain SmolVLA one as RetoVLA with K=0
+    (bit-identical to SmolVLA, and it has the attention recorder the analysis needs)."""
+    from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy, to_retovla_config
+
+    from ..evaluation import load_checkpoint
+
+    policy, pre, post = load_checkpoint(checkpoint, device=device)
+    if not isinstance(policy, RetoVLAPolicy):
+        config = to_retovla_config(policy.config, num_register_tokens=0)
+        policy = RetoVLAPolicy.from_pretrained(checkpoint, config=config)
+    policy.eval()
+    return policy, pre, post
 
 
 def analyze_checkpoint(
     checkpoint: str | Path,
     dataset_root: str | Path,
-    frames: int = 32,
+    frames: int = 64,
     out: str | Path | None = None,
+    baseline: str | Path | None = None,
     rollouts: int = 0,
     suite: str = "spatial",
     episode_length: int = 150,
-) -> dict:
-    """`analyze` on dataset frames; with `rollouts` > 0 also `rollout_masses` (that many episodes per task)."""
-    from ..evaluation import load_checkpoint, settings_for_policy
+) -> tuple[dict, dict]:
+    """All analyses of `checkpoint` (and against `baseline`); returns (result, images for the maps).
+
+    With `out` (a folder): analysis.json, the plots and report.md are written there.
+    """
+    from ..evaluation import settings_for_policy
     from ..sim.metaworld import suite_tasks
 
-    policy, pre, post = load_checkpoint(checkpoint)
-    policy.eval()
-    result = {"checkpoint": str(checkpoint), **analyze(policy, dataset_batch(dataset_root, pre, frames))}
+    policy, pre, post = load_for_analysis(checkpoint)
+    raw = dataset_frames(dataset_root, frames)
+    missing = [k for k in policy.config.image_features if k not in raw]
+    if missing:
+        raise ValueError(f"the dataset has no {missing}: analyse a checkpoint on the dataset it was trained on.")
+    images = {k: model_view(raw[k][0], policy.config) for k in policy.config.image_features}
+    result = {"checkpoint": str(checkpoint), "registers": policy.config.num_register_tokens}
+    observations = {k: v for k, v in raw.items() if k != "episode_index"}
+    result |= analyze(policy, pre(dict(observations)))
+    result["episode_index"] = raw["episode_index"]
+    base = None
+    if baseline is not None:
+        base, base_pre, base_post = load_for_analysis(baseline)
+        base_result = analyze(base, base_pre(dict(observations)))
+        result["baseline"] = {"checkpoint": str(baseline), "registers": base.config.num_register_tokens} | {
+            k: base_result[k] for k in ("masses", "per_frame", "maps", "velocity_norm")
+        }
+        result["comparison"] = compare_with_baseline(result, base_result, raw["episode_index"])
     if rollouts:
         settings = settings_for_policy(policy, episode_length)
-        result["rollouts"] = rollout_masses(policy, pre, post, suite_tasks(suite), rollouts, settings)
+        tasks = tuple(suite_tasks(suite))
+        result["rollouts"] = rollout_masses(policy, pre, post, tasks, rollouts, settings)
+        if base is not None:
+            base_rollouts = rollout_masses(base, base_pre, base_post, tasks, rollouts, settings)
+            result["rollouts"]["baseline_episodes"] = base_rollouts["episodes"]
+            result["rollouts"]["paired_delta_M_img"] = paired_episode_delta(
+                base_rollouts["episodes"], result["rollouts"]["episodes"]
+            )
+        if policy.model.register_injection is not None:
+            result["noise_rollouts"] = noise_success(policy, pre, post, tasks, rollouts, settings, result["rollouts"])
     if out is not None:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(json.dumps(result, indent=2))
-    return result
+        from .plots import plot_analysis
+        from .report import write_analysis_report
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "analysis.json").write_text(json.dumps(result, indent=2))
+        write_analysis_report(result, plot_analysis(result, out, images), out)
+    return result, images
 
 
 def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, settings) -> dict:
@@ -127,3 +250,36 @@ def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, se
                 **{f"{m}_std": float(np.std([e[m] for e in group])) for m in ("M_reg", "M_img")},
             }
     return {"episodes": per_episode, "by_outcome": by_outcome}
+
+
+def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict]) -> list[dict]:
+    """Delta M_img per held-out episode, paired by (task, seed): both policies start from the same
+    scene, though their trajectories (and so their later observations) then differ."""
+    base = {(e["task"], e["seed"]): e for e in baseline_episodes}
+    return [
+        {"task": e["task"], "seed": e["seed"], "delta_M_img": base[(e["task"], e["seed"])]["M_img"] - e["M_img"]}
+        for e in reto_episodes
+        if (e["task"], e["seed"]) in base
+    ]
+
+
+def noise_success(policy, preprocessor, postprocessor, tasks, episodes: int, settings, clean: dict) -> dict:
+    """Closed-loop success with R_scene replaced by matched Gaussian noise vs without, on the same
+    held-out seeds: Wilson intervals, the paired difference interval and McNemar's exact test."""
+    from ..evaluation import evaluate
+    from ..stats import mcnemar_exact, paired_difference_interval, wilson_interval
+
+    with register_noise(policy, scale=1.0):
+        noisy = evaluate(policy, preprocessor, postprocessor, tuple(tasks), episodes, settings)
+    by_seed = {(e["task"], e["seed"]): e["success"] for e in noisy["episodes"]}
+    pairs = [(e["success"], by_seed[(e["task"], e["seed"])]) for e in clean["episodes"]]
+    first, second = [a for a, _ in pairs], [b for _, b in pairs]
+    n = len(pairs)
+    return {
+        "episodes": n,
+        "clean": {"successes": sum(first), "rate": sum(first) / n, "ci95": list(wilson_interval(sum(first), n))},
+        "noise": {"successes": sum(second), "rate": sum(second) / n, "ci95": list(wilson_interval(sum(second), n))},
+        "difference_ci95": list(paired_difference_interval(first, second)),
+        "mcnemar": mcnemar_exact(first, second),
+        "noise_episodes": noisy["episodes"],
+    }
