@@ -38,6 +38,14 @@ def test_capture_changes_no_action(tiny_vlm, k):
     assert sorted({r["layer"] for r in records}) == [1, 3]
     assert len(records) == 2 * policy.config.num_steps
     assert policy.model.vlm_with_expert.attention_recorder is None
+    # the fast inference path (default) records the same attention as LeRobot's path
+    policy.config.fast_inference = False
+    with capture_cross_attention(policy) as slow_records:
+        policy.predict_action_chunk(obs, noise=noise)
+    fast, slow = attention_masses(records), attention_masses(slow_records)
+    for layer in (1, 3):
+        for name in ("M_reg", "M_img", "M_rest"):
+            assert fast["layers"][layer][name] == pytest.approx(slow["layers"][layer][name], abs=1e-6)
 
 
 def test_weights_match_the_attention_actually_used(tiny_vlm):

@@ -1,4 +1,5 @@
-"""With K = 0, RetoVLA is LeRobot's SmolVLA: same keys, same loss, same gradients, same actions, bit for bit."""
+"""With K = 0, RetoVLA is LeRobot's SmolVLA: same keys, same loss, same gradients, same actions, bit for bit
+(with `fast_inference=False`; the fast inference path is held to a tolerance below)."""
 
 import pytest
 import torch
@@ -16,7 +17,9 @@ def pair(request, tiny_vlm):
     torch.manual_seed(0)
     smol = SmolVLAPolicy(SmolVLAConfig(**policy_fields(tiny_vlm, cameras=cams)))
     torch.manual_seed(123)  # different init on purpose: the weights come from smol below
-    reto = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm, cameras=cams), num_register_tokens=0))
+    reto = RetoVLAPolicy(
+        RetoVLAConfig(**policy_fields(tiny_vlm, cameras=cams), num_register_tokens=0, fast_inference=False)
+    )
     assert list(smol.state_dict()) == list(reto.state_dict())
     reto.load_state_dict(smol.state_dict(), strict=True)
     return smol, reto, cams
@@ -63,3 +66,42 @@ def test_select_action_bit_identical(pair):
     smol.reset()
     other = smol.select_action(make_batch(cameras=cams, with_action=False), noise=noise + 1)
     assert not torch.equal(other, actions[0][0])
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_fast_inference_matches_lerobots_path(pair, k, monkeypatch):
+    """The fast path (SDPA, per-chunk plan) against LeRobot's eager path: same actions within 1e-5 on the
+    tiny model (float32), for SmolVLA itself (K=0) and with registers in every cross-attention layer."""
+    from lerobot_policy_retovla import fast_inference
+
+    smol, _, cams = pair
+    torch.manual_seed(7)
+    fields = policy_fields(smol.config.vlm_model_name, cameras=cams)
+    policy = RetoVLAPolicy(RetoVLAConfig(**fields, num_register_tokens=k, register_layers="all"))
+    if k == 0:
+        policy.load_state_dict(smol.state_dict(), strict=True)
+    policy.eval()
+    obs, noise = make_batch(cameras=cams, with_action=False), flow_inputs()[0]
+    steps = []
+    monkeypatch.setattr(fast_inference.ChunkPlan, "velocity", _counting(fast_inference.ChunkPlan.velocity, steps))
+    policy.config.fast_inference = False
+    slow = smol.predict_action_chunk(obs, noise=noise.clone()) if k == 0 else None
+    reference = policy.predict_action_chunk(obs, noise=noise.clone())
+    assert not steps
+    policy.config.fast_inference = True
+    fast = policy.predict_action_chunk(obs, noise=noise.clone())
+    assert len(steps) == policy.config.num_steps  # every flow step ran on the plan
+    assert (fast - reference).abs().max() <= 1e-5 and not torch.equal(fast, torch.zeros_like(fast))
+    if slow is not None:
+        assert torch.equal(slow, reference) and (fast - slow).abs().max() <= 1e-5
+    policy.train()  # training never takes the fast path
+    loss, _ = policy.forward(make_batch(cameras=cams))
+    assert len(steps) == policy.config.num_steps and loss.requires_grad
+
+
+def _counting(function, calls):
+    def wrapped(*args, **kwargs):
+        calls.append(1)
+        return function(*args, **kwargs)
+
+    return wrapped

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from conftest import CHUNK, camera_key, flow_inputs, make_batch, policy_fields
-from lerobot_policy_retovla import RetoVLAConfig
+from lerobot_policy_retovla import RetoVLAConfig, fast_inference
 from lerobot_policy_retovla import modeling_retovla as mr
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 
@@ -28,6 +28,7 @@ def record_injections(monkeypatch):
         return out
 
     monkeypatch.setattr(mr, "append_registers", spy)
+    monkeypatch.setattr(fast_inference, "append_registers", spy)
     return calls
 
 
@@ -55,8 +56,13 @@ def test_register_layers_choose_where_registers_enter(tiny_vlm, layers, expected
     assert len(record_injections) == len(expected)  # training: once per injected layer
     record_injections.clear()
     policy.eval()
+    policy.config.fast_inference = False
     policy.predict_action_chunk(make_batch(with_action=False))
-    assert len(record_injections) == len(expected) * policy.config.num_steps  # every flow step
+    assert len(record_injections) == len(expected) * policy.config.num_steps  # LeRobot's path: every flow step
+    record_injections.clear()
+    policy.config.fast_inference = True
+    policy.predict_action_chunk(make_batch(with_action=False))
+    assert len(record_injections) == len(expected)  # the fast path: once per chunk, shared by the flow steps
 
 
 def test_gradients_reach_registers_and_frozen_vlm_stays(tiny_vlm):

@@ -50,6 +50,10 @@ class RetoVLAConfig(SmolVLAConfig):
         aggregator_num_heads: heads of the Spatial Context Aggregator's attention; None = the VLM's
             number of attention heads (15 for SmolVLM2-500M). Must divide D_vlm.
         register_init_std: standard deviation of the normal initialisation of R_init.
+        fast_inference: select_action / predict_action_chunk through `fast_inference.py` (SDPA attention,
+            per-chunk caching of what the flow steps share). Changes numerics slightly (float32: max
+            action difference <= 1e-4, measured and tested); False runs LeRobot's code path exactly.
+            Training is never affected.
     """
 
     num_register_tokens: int = 2
@@ -57,6 +61,7 @@ class RetoVLAConfig(SmolVLAConfig):
     gate_init: float = 0.0
     aggregator_num_heads: int | None = None
     register_init_std: float = 0.02
+    fast_inference: bool = True
 
     def __post_init__(self):
         super().__post_init__()

@@ -27,6 +27,7 @@ from lerobot.utils.import_utils import require_package
 from torch import Tensor
 
 from .configuration_retovla import RetoVLAConfig
+from .fast_inference import ChunkPlan, sdpa_attention
 from .registers import RegisterInjection, SpatialContextAggregator, append_registers
 
 logger = logging.getLogger(__name__)
@@ -76,8 +77,11 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
         finally:
             self._cross = None
 
+    #: Set by `RetoVLAFlowMatching` while it runs its fast inference path (see fast_inference.py).
+    fast_attention: bool = False
+
     def get_attention_interface(self) -> Callable:
-        attend = super().get_attention_interface()
+        attend = sdpa_attention if self.fast_attention else super().get_attention_interface()
         if self._cross is None:
             return attend
         expert_call, layer_idx, registers = self._cross
@@ -148,6 +152,30 @@ class RetoVLAFlowMatching(VLAFlowMatching):
         valid = torch.cat([m[:, None].expand(-1, f.shape[1]) for m, f in zip(img_masks, features, strict=True)], 1)
         vlm.register_kv = self.register_injection(self.spatial_aggregator(patches, valid))
         return prefix
+
+    # ------------------------------------------------------------------ fast inference
+    def _fast(self) -> bool:
+        return self.config.fast_inference and not self.training
+
+    def sample_actions(self, images, img_masks, lang_tokens, lang_masks, state, noise=None, **kwargs) -> Tensor:
+        """LeRobot's sampling loop; with `fast_inference`, SDPA in the prefix pass and planned flow steps."""
+        if not self._fast():
+            return super().sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=noise, **kwargs)
+        self.vlm_with_expert.fast_attention = True
+        try:
+            return super().sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=noise, **kwargs)
+        finally:
+            self.vlm_with_expert.fast_attention = False
+            self._plan = None
+
+    def denoise_step(self, prefix_pad_masks, past_key_values, x_t, timestep):
+        """One flow step; on the fast path from a `ChunkPlan` made at the chunk's first step."""
+        if not self.vlm_with_expert.fast_attention or past_key_values is None:
+            return super().denoise_step(prefix_pad_masks, past_key_values, x_t, timestep)
+        plan = getattr(self, "_plan", None)
+        if plan is None or plan.cache is not past_key_values:
+            plan = self._plan = ChunkPlan(self, prefix_pad_masks, past_key_values, self.vlm_with_expert.register_kv)
+        return plan.velocity(x_t, timestep)
 
     def _image_positions(self, features: list[Tensor], prefix_len: int) -> Tensor:
         """L_prefix long: the camera of each image-patch token, -1 elsewhere (LeRobot 0.6.1's layout: per

@@ -1,0 +1,151 @@
+"""Fast inference path: the same model, with the work that LeRobot 0.6.1 repeats removed.
+
+A new action chunk is one prefix pass (vision encoder + VLM over images, language, state) and
+`num_steps` flow-matching steps of the action expert against the cached prefix K/V. In LeRobot each
+step recomputes, per layer, things that do not change within a chunk: the expert's K/V projections
+of the prefix K/V (cross-attention layers), the RoPE sin/cos, the attention masks, and the dtype
+copies of the prefix cache; its eager attention also materialises the GQA-expanded K/V and the
+float32 logits. `ChunkPlan` computes those once per chunk; every step then runs the expert layers
+with PyTorch's `scaled_dot_product_attention` and `rms_norm`. `sdpa_attention` also replaces the eager
+attention of the prefix pass.
+
+Numerics: not bit-identical to LeRobot (other kernels, other summation order). The measured
+difference on the full SmolVLA shape in float32 is reported by benchmarks/speed_vs_smolvla.py and
+tested (max |a - a_lerobot| <= 1e-4). `fast_inference=False` gives LeRobot's code path exactly.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks
+from torch import Tensor
+
+from .registers import append_registers
+
+
+def additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
+    """B x Q x L bool -> B x 1 x Q x L bias: 0 where attended, the dtype's lowest value elsewhere.
+
+    Like LeRobot's eager attention (which writes finfo.min into masked logits), a row with no key
+    left becomes uniform rather than NaN, as padded prefix queries need.
+    """
+    bias = torch.zeros(mask.shape, dtype=dtype, device=mask.device)
+    return bias.masked_fill_(~mask, torch.finfo(dtype).min)[:, None]
+
+
+def sdpa_attention(mask: Tensor, batch_size: int, head_dim: int, query: Tensor, keys: Tensor, values: Tensor) -> Tensor:
+    """LeRobot's attention interface on `scaled_dot_product_attention` (GQA without expanded copies).
+
+    query: B x Q x H x d; keys, values: B x L x H_kv x d; mask: B x Q x L bool -> B x Q x (H d).
+    """
+    q, k, v = query.transpose(1, 2), keys.transpose(1, 2), values.to(query.dtype).transpose(1, 2)
+    out = F.scaled_dot_product_attention(
+        q, k.to(q.dtype), v, attn_mask=additive_mask(mask, q.dtype), enable_gqa=q.shape[1] != k.shape[1]
+    )
+    return out.transpose(1, 2).reshape(batch_size, query.shape[1], -1)
+
+
+def rope_tables(positions: Tensor, head_dim: int, max_wavelength: float = 10_000) -> tuple[Tensor, Tensor]:
+    """cos, sin (B x L x 1 x d/2, float32) of LeRobot's RoPE for integer positions B x L."""
+    half = head_dim // 2
+    exponents = (2.0 / head_dim) * torch.arange(half, dtype=torch.float32, device=positions.device)
+    radians = positions[..., None].float() / (max_wavelength**exponents)
+    return radians.cos()[..., None, :], radians.sin()[..., None, :]
+
+
+def rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """RoPE with precomputed tables: x (B x L x H x d) rotated by halves, computed in float32."""
+    x1, x2 = x.float().chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)
+
+
+def rms_norm(norm, x: Tensor) -> Tensor:
+    """A transformers RMSNorm module (weight, variance_epsilon) through `torch.nn.functional.rms_norm`."""
+    out = F.rms_norm(x.float(), (x.shape[-1],), eps=norm.variance_epsilon)
+    return norm.weight * out.to(x.dtype)
+
+
+class ChunkPlan:
+    """Everything the flow steps of one chunk share, computed from the filled prefix cache.
+
+    Per expert layer: its kind ("self", or for cross attention (layer, bool mask, K) for the analysis
+    recorder), the prefix K/V it attends to (for cross
+    layers already through the expert's k/v projections, with the register K/V appended), the
+    additive mask and the RoPE tables of the suffix queries (and keys).
+    """
+
+    def __init__(self, model, prefix_pad_masks: Tensor, past_key_values, register_kv: dict | None):
+        vlm = model.vlm_with_expert
+        self.model, self.cache = model, past_key_values
+        chunk = model.config.chunk_size
+        batch, prefix_len = prefix_pad_masks.shape
+        expert_layers = vlm.get_model_layers([vlm.get_vlm_model().text_model, vlm.lm_expert])[1]
+        dtype = vlm.lm_expert.norm.weight.dtype
+        head_dim = vlm.config.text_config.head_dim
+        device = prefix_pad_masks.device
+
+        # masks and positions as LeRobot's denoise_step builds them (identical for every step)
+        suffix_pad = torch.ones(batch, chunk, dtype=torch.bool, device=device)
+        suffix_att = torch.ones(batch, chunk, dtype=prefix_pad_masks.dtype, device=device)
+        prefix_2d = prefix_pad_masks[:, None, :].expand(batch, chunk, prefix_len)
+        full_2d = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
+        positions = prefix_pad_masks.sum(-1)[:, None] + torch.cumsum(suffix_pad, dim=1) - 1
+        self_rope = rope_tables(positions, head_dim)
+        cross_rope = rope_tables(positions - positions.min(dim=1, keepdim=True).values, head_dim)
+
+        self.layers = []
+        for index, layer in enumerate(expert_layers):
+            if layer is None:
+                self.layers.append(None)
+                continue
+            keys = past_key_values.layers[index].keys.transpose(1, 2)  # B x L x H_kv x d (post-RoPE)
+            values = past_key_values.layers[index].values.transpose(1, 2)
+            if self._is_cross(vlm, index):
+                attn = layer.self_attn
+                k = attn.k_proj(keys.to(dtype).reshape(batch, prefix_len, -1)).view(batch, prefix_len, -1, head_dim)
+                v = attn.v_proj(values.to(dtype).reshape(batch, prefix_len, -1)).view(batch, prefix_len, -1, head_dim)
+                mask, registers = prefix_2d, (register_kv or {}).get(index)
+                if registers is not None:
+                    k, v, mask = append_registers(k, v, mask, *registers)
+                kind = (index, mask, 0 if registers is None else registers[0].shape[1])  # cross: what a recorder sees
+                plan = (kind, k, v, additive_mask(mask, dtype), cross_rope)
+            else:
+                plan = ("self", keys.to(dtype), values.to(dtype), additive_mask(full_2d, dtype), self_rope)
+            self.layers.append((layer, *plan))
+
+    @staticmethod
+    def _is_cross(vlm, index: int) -> bool:
+        every = vlm.self_attn_every_n_layers
+        return "cross" in vlm.attention_mode and not (every > 0 and index % every == 0)
+
+    def velocity(self, x_t: Tensor, timestep: Tensor) -> Tensor:
+        """v_t (B x chunk x max_action_dim, float32) of one flow step: LeRobot's `denoise_step`, planned."""
+        model = self.model
+        recorder = model.vlm_with_expert.attention_recorder
+        hidden, _, _ = model.embed_suffix(x_t, timestep)
+        for entry in self.layers:
+            if entry is None:  # fewer expert layers than VLM layers: this layer passes through
+                continue
+            layer, kind, keys, values, bias, (cos, sin) = entry
+            attn = layer.self_attn
+            x = rms_norm(layer.input_layernorm, hidden).to(attn.q_proj.weight.dtype)
+            shape = (*x.shape[:2], -1, attn.head_dim)
+            q = rotate(attn.q_proj(x).view(shape), cos, sin)
+            if kind == "self":  # the suffix attends to the prefix and to itself (causally)
+                keys = torch.cat([keys, rotate(attn.k_proj(x).view(shape), cos, sin)], dim=1)
+                values = torch.cat([values, attn.v_proj(x).view(shape)], dim=1)
+            elif recorder is not None:  # the analysis hook, as on LeRobot's path (see modeling_retovla)
+                index, mask, num_registers = kind
+                recorder(index, mask, q, keys, values, num_registers)
+            out = F.scaled_dot_product_attention(
+                q.transpose(1, 2),
+                keys.transpose(1, 2),
+                values.transpose(1, 2),
+                attn_mask=bias,
+                enable_gqa=q.shape[2] != keys.shape[2],
+            )
+            hidden = hidden + attn.o_proj(out.transpose(1, 2).reshape(*x.shape[:2], -1))
+            hidden = hidden + layer.mlp(rms_norm(layer.post_attention_layernorm, hidden))
+        out = rms_norm(model.vlm_with_expert.lm_expert.norm, hidden)
+        return model.action_out_proj(out[:, -model.config.chunk_size :].float())
