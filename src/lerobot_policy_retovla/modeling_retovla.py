@@ -29,6 +29,7 @@ from torch import Tensor
 from .configuration_retovla import RetoVLAConfig
 from .fast_inference import ChunkPlan, sdpa_attention
 from .registers import RegisterInjection, SpatialContextAggregator, append_registers
+from .validation import check_batch
 
 logger = logging.getLogger(__name__)
 
@@ -208,11 +209,20 @@ class RetoVLAPolicy(SmolVLAPolicy):
 
     def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
         """SmolVLA's training forward; with registers, the loss dict also reports sigmoid(g) as
-        `register_gate`, so lerobot-train logs the gate over training."""
+        `register_gate`, so lerobot-train logs the gate over training. Bad batches raise `BatchError`."""
+        batch = check_batch(batch, self.config, training=True, vocab_size=self._vocab_size())
         loss, loss_dict = super().forward(batch, noise=noise, time=time, reduction=reduction)
         if self.model.register_injection is not None:
             loss_dict["register_gate"] = self.register_gate.item()
         return loss, loss_dict
+
+    def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """SmolVLA's chunk prediction (behind select_action and predict_action_chunk), after `check_batch`."""
+        batch = check_batch(batch, self.config, vocab_size=self._vocab_size())
+        return super()._get_action_chunk(batch, noise, **kwargs)
+
+    def _vocab_size(self) -> int:
+        return self.model.vlm_with_expert.get_vlm_model().text_model.get_input_embeddings().num_embeddings
 
     @property
     def register_gate(self) -> Tensor | None:

@@ -1,0 +1,429 @@
+"""RetoVLA against LeRobot's SmolVLAPolicy, side by side: inference and training speed, memory, FLOPs.
+
+For each shape (the full SmolVLA shape: SmolVLM2-500M config built locally, random weights, 16 VLM
+layers, expert width 0.75, 512 px cameras; and the tiny model), camera count and VLM dtype, in one
+process, interleaved (the order rotates every repetition), medians over repetitions of:
+
+  new chunk    select_action after reset (10 flow steps, chunk 50)
+  queued       select_action from the action queue
+  train step   forward + backward + AdamW step at batch 8 (SmolVLA's defaults: expert trained)
+
+for LeRobot's SmolVLAPolicy, RetoVLA K=2 (register_layers "last" and "all") on LeRobot's code path
+(`fast_inference=False`: the cost of the registers alone) and on the fast path (the default), and
+RetoVLA K=0 on the fast path (SmolVLA's network: the fast path's own gain and numerical difference).
+Ratios are medians of per-repetition ratios (each repetition measures all policies back to back).
+Also: actions for the same noise (max |difference|), FLOPs per new chunk (torch's FlopCounterMode),
+this machine's matmul throughput and the fraction of it inference reaches, and the peak RSS of a fresh
+process per policy (build, one chunk, one training step).
+
+    .venv/bin/python benchmarks/speed_vs_smolvla.py --out runs/bench/speed_vs_smolvla.json
+    .venv/bin/python benchmarks/speed_vs_smolvla.py --shapes tiny --reps 10     # a quick look
+
+Run it on an otherwise idle machine; the JSON and the markdown table name the machine and threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from lerobot_policy_retovla import RetoVLAConfig
+from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
+
+CHUNK, STATE, ACTION, TOKENS = 50, 6, 6, 24
+SHAPES = {"full": ("smolvlm2-500m-shape", 512), "tiny": ("tiny", 64)}
+#: name -> (registers K, register_layers, fast_inference); None = LeRobot's SmolVLAPolicy
+VARIANTS = {
+    "smolvla": None,
+    "retovla K=2 last, LeRobot path": (2, "last", False),
+    "retovla K=2 last": (2, "last", True),
+    "retovla K=2 all, LeRobot path": (2, "all", False),
+    "retovla K=2 all": (2, "all", True),
+    "retovla K=0": (0, "last", True),
+}
+#: variants that share one model object (only fast_inference differs)
+MODEL_OF = {
+    "smolvla": "smolvla",
+    "retovla K=2 last, LeRobot path": "last",
+    "retovla K=2 last": "last",
+    "retovla K=2 all, LeRobot path": "all",
+    "retovla K=2 all": "all",
+    "retovla K=0": "k0",
+}
+TRAINED = ("smolvla", "last", "all")  # models whose training step is timed
+
+
+def fields(shape: str, cameras: int, device: str) -> dict:
+    preset, image = SHAPES[shape]
+    inputs = {
+        f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, image, image)) for i in range(cameras)
+    }
+    inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (STATE,))
+    return dict(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
+        vlm_model_name=str(ensure_tiny_vlm(preset)),
+        resize_imgs_with_padding=(image, image),
+        chunk_size=CHUNK,
+        n_action_steps=CHUNK,
+        device=device,
+        push_to_hub=False,
+    )
+
+
+def build_models(shape: str, cameras: int, dtype: str, device: str, names=("smolvla", "last", "all", "k0")) -> dict:
+    """The policies of one configuration; every RetoVLA one carries SmolVLA's weights (registers new)."""
+    torch.manual_seed(0)
+    smol = SmolVLAPolicy(SmolVLAConfig(**fields(shape, cameras, device)))
+    models = {"smolvla": smol}
+    settings = {"last": (2, "last"), "all": (2, "all"), "k0": (0, "last")}
+    for name in names:
+        if name == "smolvla":
+            continue
+        k, layers = settings[name]
+        reto = RetoVLAPolicy(
+            RetoVLAConfig(**fields(shape, cameras, device), num_register_tokens=k, register_layers=layers)
+        )
+        missing, unexpected = reto.load_state_dict(smol.state_dict(), strict=False)
+        assert not unexpected and all(m.startswith("model.spatial_aggregator") or "register" in m for m in missing)
+        models[name] = reto
+    models = {n: m for n, m in models.items() if n in names}
+    for model in models.values():
+        if dtype == "bf16":  # as LeRobot loads a pretrained VLM (torch_dtype="bfloat16"); the expert stays fp32
+            model.model.vlm_with_expert.vlm.to(torch.bfloat16)
+        model.to(device)
+    return models
+
+
+def observation(shape: str, cameras: int, batch: int, device: str, with_action: bool, seed: int = 0) -> dict:
+    image = SHAPES[shape][1]
+    g = torch.Generator().manual_seed(seed)
+    out = {f"observation.images.cam{i}": torch.rand(batch, 3, image, image, generator=g) for i in range(cameras)}
+    out["observation.state"] = torch.randn(batch, STATE, generator=g)
+    out["observation.language.tokens"] = torch.randint(5, 300, (batch, TOKENS), generator=g)
+    out["observation.language.attention_mask"] = torch.ones(batch, TOKENS, dtype=torch.bool)
+    if with_action:
+        out["action"] = torch.randn(batch, CHUNK, ACTION, generator=g)
+        out["action_is_pad"] = torch.zeros(batch, CHUNK, dtype=torch.bool)
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in out.items()}
+
+
+def sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def timed(fn, device: str) -> float:
+    sync(device)
+    start = time.perf_counter()
+    fn()
+    sync(device)
+    return 1000 * (time.perf_counter() - start)
+
+
+def set_fast(model, variant: str) -> None:
+    spec = VARIANTS[variant]
+    if spec is not None:
+        model.config.fast_inference = spec[2]
+
+
+def new_chunk_ms(model, variant: str, obs: dict, device: str) -> tuple[float, float]:
+    """(new chunk, queued action) latency in ms."""
+    model.eval()
+    set_fast(model, variant)
+    model.reset()
+    with torch.no_grad():
+        first = timed(lambda: model.select_action(obs), device)
+        queued = timed(lambda: model.select_action(obs), device)
+    return first, queued
+
+
+def train_step_ms(model, optimizer, batch: dict, device: str) -> float:
+    model.train()
+
+    def step():
+        loss, _ = model.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    return timed(step, device)
+
+
+def params(model) -> dict:
+    named = list(model.named_parameters())
+    registers = set(model.register_parameter_names()) if isinstance(model, RetoVLAPolicy) else set()
+    return {
+        "total": sum(p.numel() for _, p in named),
+        "trainable": sum(p.numel() for _, p in named if p.requires_grad),
+        "registers": sum(p.numel() for n, p in named if n in registers),
+    }
+
+
+def chunk_flops(model, variant: str, obs: dict) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model.eval()
+    set_fast(model, variant)
+    model.reset()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    for p in trainable:  # FlopCounterMode's module tracker hooks autograd on any tensor that requires grad
+        p.requires_grad_(False)
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model.select_action(obs)
+    finally:
+        for p in trainable:
+            p.requires_grad_(True)
+    return counter.get_total_flops()
+
+
+def matmul_gflops(dtype: torch.dtype, device: str, n: int = 2048, seconds: float = 2.0) -> float:
+    """Sustained n x n x n matmul throughput of this machine (GFLOP/s)."""
+    a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
+    torch.mm(a, b)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        torch.mm(a, b)
+        count += 1
+    sync(device)
+    return 2 * n**3 * count / (time.perf_counter() - start) / 1e9
+
+
+def actions_for_noise(model, variant: str, obs: dict, noise: torch.Tensor) -> torch.Tensor:
+    model.eval()
+    set_fast(model, variant)
+    with torch.no_grad():
+        return model.predict_action_chunk(obs, noise=noise.clone())
+
+
+def action_differences(models: dict, obs: dict, device: str) -> dict:
+    """Max |a - a_ref| for the same noise, before any training step changes the weights."""
+    numerics = {}
+    noise = torch.randn(1, CHUNK, models["smolvla"].config.max_action_dim, generator=torch.Generator().manual_seed(5))
+    noise = noise.to(device)
+    smol = actions_for_noise(models["smolvla"], "smolvla", obs, noise)
+    k0 = actions_for_noise(models["k0"], "retovla K=0", obs, noise)
+    numerics["max_abs_action_difference"] = {"retovla K=0 fast vs smolvla": (k0 - smol).abs().max().item()}
+    for layers in ("last", "all"):
+        slow = actions_for_noise(models[layers], f"retovla K=2 {layers}, LeRobot path", obs, noise)
+        fast = actions_for_noise(models[layers], f"retovla K=2 {layers}", obs, noise)
+        numerics["max_abs_action_difference"][f"retovla K=2 {layers} fast vs LeRobot path"] = (
+            (fast - slow).abs().max().item()
+        )
+    numerics["action_scale"] = smol.abs().max().item()
+
+    return numerics
+
+
+def bench_config(shape: str, cameras: int, dtype: str, reps: int, device: str) -> dict:
+    started = time.perf_counter()
+    models = build_models(shape, cameras, dtype, device)
+    build_s = time.perf_counter() - started
+    optims = {n: torch.optim.AdamW([p for p in models[n].parameters() if p.requires_grad], lr=1e-5) for n in TRAINED}
+    obs = observation(shape, cameras, 1, device, with_action=False)
+    numerics = action_differences(models, obs, device)  # first: the timed training steps change weights
+    train_batch = observation(shape, cameras, 8, device, with_action=True, seed=1)
+    variants = list(VARIANTS)
+    samples = {v: {"new_chunk_ms": [], "queued_ms": []} for v in variants}
+    train = {n: [] for n in TRAINED}
+    for rep in range(reps + 1):  # repetition 0 warms up
+        shift = rep % len(variants)
+        for variant in variants[shift:] + variants[:shift]:
+            first, queued = new_chunk_ms(models[MODEL_OF[variant]], variant, obs, device)
+            if rep:
+                samples[variant]["new_chunk_ms"].append(first)
+                samples[variant]["queued_ms"].append(queued)
+        for name in TRAINED[rep % 3 :] + TRAINED[: rep % 3]:
+            ms = train_step_ms(models[name], optims[name], train_batch, device)
+            if rep:
+                train[name].append(ms)
+    out = {"shape": shape, "cameras": cameras, "dtype": dtype, "reps": reps, "build_s": build_s, "variants": {}}
+    out |= numerics
+    base_chunk = samples["smolvla"]["new_chunk_ms"]
+    for variant in variants:
+        s = samples[variant]
+        row = {m: statistics.median(v) for m, v in s.items()}
+        row["new_chunk_ratio_to_smolvla"] = statistics.median(
+            a / b for a, b in zip(s["new_chunk_ms"], base_chunk, strict=True)
+        )
+        model = MODEL_OF[variant]
+        if model in train and variant in ("smolvla", "retovla K=2 last", "retovla K=2 all"):
+            row["train_step_ms"] = statistics.median(train[model])
+            row["train_ratio_to_smolvla"] = statistics.median(
+                a / b for a, b in zip(train[model], train["smolvla"], strict=True)
+            )
+        row["params"] = params(models[model])
+        out["variants"][variant] = row
+
+    out["flops_per_new_chunk"] = {
+        v: chunk_flops(models[MODEL_OF[v]], v, obs) for v in ("smolvla", "retovla K=2 last", "retovla K=2 all")
+    }
+    del models, optims
+    return out
+
+
+def rss_worker(shape: str, cameras: int, dtype: str, model: str, device: str) -> dict:
+    """Peak RSS of a fresh process: build one policy, one new chunk, one training step at batch 8."""
+    policy = build_models(shape, cameras, dtype, device, names=(model,))[model]
+    new_chunk_ms(
+        policy,
+        "smolvla" if model == "smolvla" else f"retovla K=2 {model}",
+        observation(shape, cameras, 1, device, False),
+        device,
+    )
+    optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+    train_step_ms(policy, optimizer, observation(shape, cameras, 8, device, True, seed=1), device)
+    return {"peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+
+
+def peak_rss(shape: str, cameras: int, dtype: str, threads: int, device: str) -> dict:
+    out = {}
+    for model in TRAINED:
+        cmd = [
+            sys.executable,
+            __file__,
+            "--rss-worker",
+            f"{shape},{cameras},{dtype},{model}",
+            "--threads",
+            str(threads),
+        ]
+        cmd += ["--device", device]
+        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        out[model] = json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_gib"]
+    return out
+
+
+def machine(device: str) -> str:
+    if device == "cuda":
+        return torch.cuda.get_device_name()
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores, {platform.system()}"
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        f"Machine: {result['machine']}; torch {result['torch']}, {result['threads']} threads; "
+        f"device {result['device']}.",
+        f"Matmul throughput (2048^3): fp32 {result['matmul_gflops']['fp32']:.0f} GFLOP/s, "
+        f"bf16 {result['matmul_gflops']['bf16']:.0f} GFLOP/s.",
+        "",
+        "| shape | cams | VLM dtype | policy | new chunk ms | × SmolVLA | queued ms | train step ms | × SmolVLA "
+        "| peak RSS GiB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in result["configs"]:
+        rss = c.get("peak_rss_gib", {})
+        for name, v in c["variants"].items():
+            train = f"{v['train_step_ms']:.0f} | {v['train_ratio_to_smolvla']:.3f}" if "train_step_ms" in v else "| "
+            model = MODEL_OF[name]
+            memory = (
+                f"{rss[model]:.2f}"
+                if model in rss and name in ("smolvla", "retovla K=2 last", "retovla K=2 all")
+                else ""
+            )
+            lines.append(
+                f"| {c['shape']} | {c['cameras']} | {c['dtype']} | {name} | {v['new_chunk_ms']:.0f} | "
+                f"{v['new_chunk_ratio_to_smolvla']:.3f} | {v['queued_ms']:.3f} | {train} | {memory} |"
+            )
+    lines += [
+        "",
+        "| shape | cams | VLM dtype | max abs action difference (same noise) | FLOPs per new chunk | "
+        "fraction of matmul peak (fast RetoVLA K=2 last) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in result["configs"]:
+        diffs = "; ".join(f"{k}: {v:.1e}" for k, v in c["max_abs_action_difference"].items())
+        flops = c["flops_per_new_chunk"]["retovla K=2 last"]
+        seconds = c["variants"]["retovla K=2 last"]["new_chunk_ms"] / 1000
+        peak = result["matmul_gflops"]["bf16" if c["dtype"] == "bf16" else "fp32"]
+        lines.append(
+            f"| {c['shape']} | {c['cameras']} | {c['dtype']} | {diffs} | {flops / 1e9:.1f} GFLOP | "
+            f"{flops / seconds / 1e9 / peak:.1%} of {peak:.0f} GFLOP/s |"
+        )
+    lines += [
+        "",
+        "| shape | policy | total params | trainable (SmolVLA defaults) | registers |",
+        "|---|---|---|---|---|",
+    ]
+    for c in result["configs"]:
+        if c["cameras"] != 1 or c["dtype"] != result["configs"][0]["dtype"]:
+            continue
+        for name in ("smolvla", "retovla K=2 last", "retovla K=2 all"):
+            p = c["variants"][name]["params"]
+            lines.append(f"| {c['shape']} | {name} | {p['total']:,} | {p['trainable']:,} | {p['registers']:,} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--shapes", default="full,tiny", help="comma-separated: full, tiny (default: both)")
+    parser.add_argument("--cameras", default="1,2", help="camera counts of the full shape (default: 1,2)")
+    parser.add_argument("--dtypes", default="bf16,fp32", help="VLM dtypes of the full shape (default: bf16,fp32)")
+    parser.add_argument("--reps", type=int, default=5, help="interleaved repetitions after one warm-up (default: 5)")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch threads")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--no-rss", action="store_true", help="skip the per-policy peak-RSS subprocesses")
+    parser.add_argument("--out", default="runs/bench/speed_vs_smolvla.json", help="results JSON (+ .md beside)")
+    parser.add_argument("--rss-worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.rss_worker:
+        shape, cameras, dtype, model = args.rss_worker.split(",")
+        print(json.dumps(rss_worker(shape, int(cameras), dtype, model, args.device)))
+        return
+    result = {
+        "machine": machine(args.device),
+        "device": args.device,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "matmul_gflops": {
+            "fp32": matmul_gflops(torch.float32, args.device),
+            "bf16": matmul_gflops(torch.bfloat16, args.device),
+        },
+        "configs": [],
+    }
+    configs = []
+    for shape in args.shapes.split(","):
+        if shape == "tiny":
+            configs.append(("tiny", 1, "fp32"))
+            continue
+        configs += [(shape, int(c), d) for d in args.dtypes.split(",") for c in args.cameras.split(",")]
+    for shape, cameras, dtype in configs:
+        print(f"{shape}, {cameras} camera(s), VLM {dtype} ...", flush=True)
+        config = bench_config(shape, cameras, dtype, args.reps, args.device)
+        if not args.no_rss:
+            config["peak_rss_gib"] = peak_rss(shape, cameras, dtype, args.threads, args.device)
+        result["configs"].append(config)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2))  # after every configuration: a cut run keeps its figures
+        out.with_suffix(".md").write_text(markdown(result) + "\n")
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()
