@@ -9,8 +9,9 @@ process, interleaved (the order rotates every repetition), medians over repetiti
   train step   forward + backward + AdamW step at batch 8 (SmolVLA's defaults: expert trained)
 
 for LeRobot's SmolVLAPolicy, RetoVLA K=2 (register_layers "last" and "all") on LeRobot's code path
-(`fast_inference=False`: the cost of the registers alone) and on the fast path (the default), and
-RetoVLA K=0 on the fast path (SmolVLA's network: the fast path's own gain and numerical difference).
+(`fast_inference=False`: the cost of the registers alone), on the fast path (the default), and with
+the expert in bfloat16 (`fast_inference_expert_dtype`, an explicit option), and RetoVLA K=0 on the
+fast path (SmolVLA's network: the fast path's own gain and numerical difference).
 Ratios are medians of per-repetition ratios (each repetition measures all policies back to back).
 Also: actions for the same noise (max |difference|), FLOPs per new chunk (torch's FlopCounterMode),
 this machine's matmul throughput and the fraction of it inference reaches, and the peak RSS of a fresh
@@ -48,20 +49,22 @@ from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 CHUNK, STATE, ACTION, TOKENS = 50, 6, 6, 24
 SHAPES = {"full": ("smolvlm2-500m-shape", 512), "tiny": ("tiny", 64)}
-#: name -> (registers K, register_layers, fast_inference); None = LeRobot's SmolVLAPolicy
+#: name -> (fast_inference, fast_inference_expert_dtype); None = LeRobot's SmolVLAPolicy
 VARIANTS = {
     "smolvla": None,
-    "retovla K=2 last, LeRobot path": (2, "last", False),
-    "retovla K=2 last": (2, "last", True),
-    "retovla K=2 all, LeRobot path": (2, "all", False),
-    "retovla K=2 all": (2, "all", True),
-    "retovla K=0": (0, "last", True),
+    "retovla K=2 last, LeRobot path": (False, "float32"),
+    "retovla K=2 last": (True, "float32"),
+    "retovla K=2 last, bf16 expert": (True, "bfloat16"),
+    "retovla K=2 all, LeRobot path": (False, "float32"),
+    "retovla K=2 all": (True, "float32"),
+    "retovla K=0": (True, "float32"),
 }
 #: variants that share one model object (only fast_inference differs)
 MODEL_OF = {
     "smolvla": "smolvla",
     "retovla K=2 last, LeRobot path": "last",
     "retovla K=2 last": "last",
+    "retovla K=2 last, bf16 expert": "last",
     "retovla K=2 all, LeRobot path": "all",
     "retovla K=2 all": "all",
     "retovla K=0": "k0",
@@ -140,7 +143,7 @@ def timed(fn, device: str) -> float:
 def set_fast(model, variant: str) -> None:
     spec = VARIANTS[variant]
     if spec is not None:
-        model.config.fast_inference = spec[2]
+        model.config.fast_inference, model.config.fast_inference_expert_dtype = spec
 
 
 def new_chunk_ms(model, variant: str, obs: dict, device: str) -> tuple[float, float]:
@@ -227,6 +230,11 @@ def action_differences(models: dict, obs: dict, device: str) -> dict:
         numerics["max_abs_action_difference"][f"retovla K=2 {layers} fast vs LeRobot path"] = (
             (fast - slow).abs().max().item()
         )
+    slow = actions_for_noise(models["last"], "retovla K=2 last, LeRobot path", obs, noise)
+    bf16 = actions_for_noise(models["last"], "retovla K=2 last, bf16 expert", obs, noise)
+    numerics["max_abs_action_difference"]["retovla K=2 last bf16 expert vs LeRobot path"] = (
+        (bf16 - slow).abs().max().item()
+    )
     numerics["action_scale"] = smol.abs().max().item()
 
     return numerics

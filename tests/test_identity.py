@@ -105,3 +105,35 @@ def _counting(function, calls):
         return function(*args, **kwargs)
 
     return wrapped
+
+
+def test_fast_path_follows_weight_updates_and_the_bf16_option(tiny_vlm):
+    """Packed / cast weights are remade when the weights change (an optimizer step, a load), and the
+    bfloat16 expert option changes the actions by a bounded amount only when asked for."""
+    from lerobot_policy_retovla.fast_inference import linear
+
+    torch.manual_seed(3)
+    policy = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm, cameras=2), register_layers="all"))
+    obs, noise = make_batch(cameras=2, with_action=False), flow_inputs()[0]
+
+    def actions(fast, dtype="float32"):
+        policy.config.fast_inference, policy.config.fast_inference_expert_dtype = fast, dtype
+        return policy.predict_action_chunk(obs, noise=noise.clone())
+
+    assert (actions(True) - actions(False)).abs().max() <= 1e-5
+    optimizer = torch.optim.SGD(policy.parameters(), lr=0.5)
+    policy.train()
+    policy.forward(make_batch(cameras=2))[0].backward()
+    optimizer.step()  # in-place weight update: the packed copies are stale now
+    after_fast, after_slow = actions(True), actions(False)
+    assert (after_fast - after_slow).abs().max() <= 1e-5
+    bf16 = actions(True, "bfloat16")
+    assert 0 < (bf16 - after_slow).abs().max() <= 5e-2
+    layer = torch.nn.Linear(8, 4)
+    x = torch.randn(3, 8)
+    assert torch.allclose(linear(layer, x), layer(x), atol=1e-6)
+    with torch.no_grad():
+        layer.weight.mul_(2)
+    assert torch.allclose(linear(layer, x), layer(x), atol=1e-6)
+    with pytest.raises(ValueError, match="fast_inference_expert_dtype"):
+        RetoVLAConfig(**policy_fields(tiny_vlm), fast_inference_expert_dtype="float16")

@@ -54,6 +54,9 @@ class RetoVLAConfig(SmolVLAConfig):
             per-chunk caching of what the flow steps share). Changes numerics slightly (float32: max
             action difference <= 1e-4, measured and tested); False runs LeRobot's code path exactly.
             Training is never affected.
+        fast_inference_expert_dtype: "float32" (default: the expert's own dtype) or "bfloat16": on the
+            fast path, run the action expert's linear layers in bfloat16. Faster where bfloat16 matmuls
+            are (AMX CPUs, GPUs); changes the actions more (difference measured in the benchmark).
     """
 
     num_register_tokens: int = 2
@@ -62,6 +65,7 @@ class RetoVLAConfig(SmolVLAConfig):
     aggregator_num_heads: int | None = None
     register_init_std: float = 0.02
     fast_inference: bool = True
+    fast_inference_expert_dtype: str = "float32"
 
     def __post_init__(self):
         super().__post_init__()
@@ -71,6 +75,11 @@ class RetoVLAConfig(SmolVLAConfig):
 
     # ---------------------------------------------------------------- validation
     def _validate_registers(self) -> None:
+        if self.fast_inference_expert_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                "fast_inference_expert_dtype must be 'float32' or 'bfloat16'; "
+                f"got {self.fast_inference_expert_dtype!r}."
+            )
         k = self.num_register_tokens
         if isinstance(k, bool) or not isinstance(k, int) or k < 0:
             raise ValueError(f"num_register_tokens must be an integer >= 0 (0 = the SmolVLA baseline); got {k!r}.")

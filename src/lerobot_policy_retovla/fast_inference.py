@@ -6,12 +6,15 @@ step recomputes, per layer, things that do not change within a chunk: the expert
 of the prefix K/V (cross-attention layers), the RoPE sin/cos, the attention masks, and the dtype
 copies of the prefix cache; its eager attention also materialises the GQA-expanded K/V and the
 float32 logits. `ChunkPlan` computes those once per chunk; every step then runs the expert layers
-with PyTorch's `scaled_dot_product_attention` and `rms_norm`. `sdpa_attention` also replaces the eager
-attention of the prefix pass.
+with PyTorch's `scaled_dot_product_attention` and `rms_norm`, and on CPU in float32 its linear layers
+through MKL's packed GEMM (the weights re-packed only when they change; same products, about 1.3-2x
+faster at the expert's 50-row matmuls). `sdpa_attention` also replaces the prefix pass's eager attention.
 
 Numerics: not bit-identical to LeRobot (other kernels, other summation order). The measured
 difference on the full SmolVLA shape in float32 is reported by benchmarks/speed_vs_smolvla.py and
 tested (max |a - a_lerobot| <= 1e-4). `fast_inference=False` gives LeRobot's code path exactly.
+`fast_inference_expert_dtype="bfloat16"` also runs the expert's linear layers in bfloat16 (AMX on
+recent Xeons, tensor cores on GPUs): faster again, at a measured, larger action difference.
 """
 
 from __future__ import annotations
@@ -60,6 +63,37 @@ def rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)
 
 
+_MKL = torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_linear")
+
+
+def linear(module: torch.nn.Linear, x: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+    """module(x), float32 on CPU through MKL's packed GEMM (the same products); with `dtype` bfloat16,
+    in bfloat16 (a numerics-changing option). The packed or cast weight is kept on the module and
+    remade when the weight changes (another tensor, an in-place update, another row count)."""
+    weight = module.weight
+    if dtype is not None and dtype != weight.dtype:
+        key = (weight.data_ptr(), weight._version, dtype)
+        cached = getattr(module, "_retovla_cast", None)
+        if cached is None or cached[0] != key:
+            bias = None if module.bias is None else module.bias.detach().to(dtype)
+            cached = module._retovla_cast = (key, weight.detach().to(dtype), bias)
+        return F.linear(x.to(dtype), cached[1], cached[2]).to(x.dtype)
+    if not _MKL or x.device.type != "cpu" or weight.dtype != torch.float32 or x.dtype != torch.float32:
+        return module(x)
+    rows = x.numel() // x.shape[-1]
+    key = (weight.data_ptr(), weight._version, rows)
+    cached = getattr(module, "_retovla_packed", None)
+    if cached is None or cached[0] != key:
+        cached = module._retovla_packed = (key, torch.ops.mkl._mkl_reorder_linear_weight(weight.detach(), rows))
+    return torch.ops.mkl._mkl_linear(x, cached[1], weight.detach(), module.bias, rows)
+
+
+def mlp(module, x: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+    """A transformers Llama MLP, down(act(gate(x)) * up(x)), with `linear`."""
+    hidden = module.act_fn(linear(module.gate_proj, x, dtype)) * linear(module.up_proj, x, dtype)
+    return linear(module.down_proj, hidden, dtype)
+
+
 def rms_norm(norm, x: Tensor) -> Tensor:
     """A transformers RMSNorm module (weight, variance_epsilon) through `torch.nn.functional.rms_norm`."""
     out = F.rms_norm(x.float(), (x.shape[-1],), eps=norm.variance_epsilon)
@@ -78,6 +112,7 @@ class ChunkPlan:
     def __init__(self, model, prefix_pad_masks: Tensor, past_key_values, register_kv: dict | None):
         vlm = model.vlm_with_expert
         self.model, self.cache = model, past_key_values
+        self.dtype = torch.bfloat16 if model.config.fast_inference_expert_dtype == "bfloat16" else None
         chunk = model.config.chunk_size
         batch, prefix_len = prefix_pad_masks.shape
         expert_layers = vlm.get_model_layers([vlm.get_vlm_model().text_model, vlm.lm_expert])[1]
@@ -131,10 +166,10 @@ class ChunkPlan:
             attn = layer.self_attn
             x = rms_norm(layer.input_layernorm, hidden).to(attn.q_proj.weight.dtype)
             shape = (*x.shape[:2], -1, attn.head_dim)
-            q = rotate(attn.q_proj(x).view(shape), cos, sin)
+            q = rotate(linear(attn.q_proj, x, self.dtype).view(shape), cos, sin)
             if kind == "self":  # the suffix attends to the prefix and to itself (causally)
-                keys = torch.cat([keys, rotate(attn.k_proj(x).view(shape), cos, sin)], dim=1)
-                values = torch.cat([values, attn.v_proj(x).view(shape)], dim=1)
+                keys = torch.cat([keys, rotate(linear(attn.k_proj, x, self.dtype).view(shape), cos, sin)], dim=1)
+                values = torch.cat([values, linear(attn.v_proj, x, self.dtype).view(shape)], dim=1)
             elif recorder is not None:  # the analysis hook, as on LeRobot's path (see modeling_retovla)
                 index, mask, num_registers = kind
                 recorder(index, mask, q, keys, values, num_registers)
@@ -145,7 +180,7 @@ class ChunkPlan:
                 attn_mask=bias,
                 enable_gqa=q.shape[2] != keys.shape[2],
             )
-            hidden = hidden + attn.o_proj(out.transpose(1, 2).reshape(*x.shape[:2], -1))
-            hidden = hidden + layer.mlp(rms_norm(layer.post_attention_layernorm, hidden))
+            hidden = hidden + linear(attn.o_proj, out.transpose(1, 2).reshape(*x.shape[:2], -1), self.dtype)
+            hidden = hidden + mlp(layer.mlp, rms_norm(layer.post_attention_layernorm, hidden), self.dtype)
         out = rms_norm(model.vlm_with_expert.lm_expert.norm, hidden)
         return model.action_out_proj(out[:, -model.config.chunk_size :].float())
