@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from lerobot.configs import PreTrainedConfig
@@ -35,6 +36,7 @@ logger = logging.getLogger(__name__)
 
 #: State-dict prefixes of the parameters RetoVLA adds to SmolVLA (all of them; nothing else is new).
 REGISTER_PREFIXES = ("model.spatial_aggregator.", "model.register_injection.")
+TRAINING_RNG_FILE = "training_rng.safetensors"
 _HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
 
 
@@ -206,15 +208,35 @@ class RetoVLAPolicy(SmolVLAPolicy):
         self.init_rtc_processor()
         self.model = RetoVLAFlowMatching(config, rtc_processor=self.rtc_processor)
         self.reset()
+        # The training noise a_1 and flow time t come from the policy's own RNG stream, seeded from the
+        # run's seed (lerobot-train seeds before it builds the policy) and saved with every checkpoint:
+        # LeRobot's resume restores the global RNG, but its DataLoader then draws a seed from it, which
+        # would shift every later a_1 and t. With this stream a resumed run is bit-identical to an
+        # uninterrupted one (tested with a real kill -9).
+        self.training_rng_state = torch.Generator().manual_seed(torch.initial_seed()).get_state()
 
     def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
         """SmolVLA's training forward; with registers, the loss dict also reports sigmoid(g) as
         `register_gate`, so lerobot-train logs the gate over training. Bad batches raise `BatchError`."""
         batch = check_batch(batch, self.config, training=True, vocab_size=self._vocab_size())
+        if self.training and (noise is None or time is None):
+            noise, time = self._training_noise_and_time(batch, noise, time)
         loss, loss_dict = super().forward(batch, noise=noise, time=time, reduction=reduction)
         if self.model.register_injection is not None:
             loss_dict["register_gate"] = self.register_gate.item()
         return loss, loss_dict
+
+    def _training_noise_and_time(self, batch: dict[str, Tensor], noise, time) -> tuple[Tensor, Tensor]:
+        """a_1 ~ N(0, I) (B x chunk x max_action_dim) and t (B), by LeRobot's own samplers, from the
+        policy's RNG stream (drawn on CPU, then moved to the batch's device)."""
+        action = batch["action"]
+        shape = (action.shape[0], action.shape[1], self.config.max_action_dim)
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.training_rng_state)
+            noise = self.model.sample_noise(shape, "cpu") if noise is None else noise
+            time = self.model.sample_time(shape[0], "cpu") if time is None else time
+            self.training_rng_state = torch.get_rng_state()
+        return noise.to(action.device), time.to(action.device)
 
     def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """SmolVLA's chunk prediction (behind select_action and predict_action_chunk), after `check_batch`."""
@@ -234,7 +256,29 @@ class RetoVLAPolicy(SmolVLAPolicy):
         """Names of the parameters RetoVLA adds to SmolVLA."""
         return [n for n, _ in self.named_parameters() if n.startswith(REGISTER_PREFIXES)]
 
-    # ------------------------------------------------------------------ loading
+    # ------------------------------------------------------------------ saving and loading
+    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+        """LeRobot's save, made atomic per file: written into `.partial/`, then moved in with
+        os.replace, weights first and config.json last. A kill mid-save leaves either the previous
+        files or a folder without config.json, which refuses to load; never a truncated file."""
+        import os
+        import shutil
+
+        save_directory = Path(save_directory)
+        partial = save_directory / ".partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        super()._save_pretrained(partial, state_dict)
+        from safetensors.torch import save_file
+
+        save_file({"state": self.training_rng_state}, str(partial / TRAINING_RNG_FILE))
+        names = sorted((f.name for f in partial.iterdir()), key=lambda name: name == "config.json")
+        for name in names:
+            with open(partial / name, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(partial / name, save_directory / name)
+        partial.rmdir()
+
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: PreTrainedConfig | None = None, **kwargs):
         """Load a RetoVLA checkpoint, or a SmolVLA one (e.g. `lerobot/smolvla_base`) as RetoVLA.
@@ -245,10 +289,23 @@ class RetoVLAPolicy(SmolVLAPolicy):
         """
         if config is None:
             hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
-            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+            try:
+                config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+            except Exception as err:  # truncated JSON, unknown or wrong-typed fields, no config.json
+                raise ValueError(
+                    f"{pretrained_name_or_path}: its config.json cannot be read as a policy config "
+                    f"({type(err).__name__}: {err}). Was the save cut short, or the file edited? Use another "
+                    "checkpoint (checkpoints/last is the last whole one); nothing was changed on disk."
+                ) from err
         if not isinstance(config, RetoVLAConfig):
             config = to_retovla_config(config)
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        rng_file = Path(str(pretrained_name_or_path)) / TRAINING_RNG_FILE
+        if rng_file.is_file():  # where training left its noise stream (see __init__)
+            from safetensors.torch import load_file
+
+            policy.training_rng_state = load_file(str(rng_file))["state"]
+        return policy
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):

@@ -150,6 +150,30 @@ def _analyze(args: argparse.Namespace) -> None:
     print(f"report: {Path(args.out) / 'report.md'}")
 
 
+def _check_data(args: argparse.Namespace) -> None:
+    from .data_check import check_dataset
+
+    problems = check_dataset(args.dataset)
+    for problem in problems:
+        print(f"problem: {problem}")
+    if problems:
+        raise SystemExit(1)
+    print(f"{args.dataset}: no problems found")
+
+
+def _serve(args: argparse.Namespace) -> None:
+    from .serving import serve
+
+    server, servicer = serve(args.host, args.port, max_clients=args.max_clients, workers=args.workers)
+    print(
+        f"policy server on {args.host}:{servicer.port} (LeRobot async-inference protocol); Ctrl-C stops it", flush=True
+    )
+    try:
+        server.wait_for_termination()
+    except KeyboardInterrupt:
+        server.stop(grace=2)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -286,6 +310,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default="spatial", help="with --rollouts: suite or tasks (default: spatial)")
     p.add_argument("--episode-length", type=int, default=150, help="with --rollouts: step limit (default: 150)")
     p.set_defaults(func=_analyze)
+
+    p = sub.add_parser(
+        "check-data",
+        help="check a LeRobotDataset folder for missing episodes, NaN/inf actions or states, broken files",
+        description="Reads a LeRobotDataset v3 folder and lists what would spoil training, each with its fix: "
+        "damaged metadata, episodes counted but without frames, frame counts that disagree, unreadable parquet "
+        "files, NaN or inf in float features. Exit status 1 when there is a problem. Never writes.",
+    )
+    p.add_argument("dataset", help="the dataset folder (holding meta/ and data/)")
+    p.set_defaults(func=_check_data)
+
+    p = sub.add_parser(
+        "serve",
+        help="serve checkpoints to robot clients over LeRobot's async-inference gRPC protocol",
+        description="LeRobot's PolicyServer protocol (lerobot.async_inference), for plugin policies such as "
+        "retovla and for several robot clients at once: each client gets its own observation queue and replies; "
+        "checkpoints "
+        "are loaded once and shared; inference is serialised. LeRobot's RobotClient connects unchanged "
+        "(--server_address=HOST:PORT --policy_type=retovla --pretrained_name_or_path=CKPT). The protocol pickles "
+        "its payloads: serve on trusted networks only.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default: 8080; 0 picks a free one)")
+    p.add_argument("--max-clients", type=int, default=16, help="clients served at once (default: 16)")
+    p.add_argument("--workers", type=int, default=32, help="gRPC worker threads (default: 32)")
+    p.set_defaults(func=_serve)
 
     from .cli_libero import add_libero_parser
 

@@ -1,0 +1,166 @@
+"""LeRobot's async-inference policy server, for plugin policies and for several robot clients at once.
+
+LeRobot 0.6.1's `PolicyServer` (gRPC, `lerobot.transport` protocol) refuses any policy type outside
+its `SUPPORTED_POLICIES` list (so `retovla`), and it serves one client: one observation queue, one
+policy, and `Ready` resets the server, so with two robots connected one can receive the actions
+computed from the other's observation. `RetoVLAPolicyServer` subclasses it and overrides only the
+RPC handlers: the same messages and the same pickled `RemotePolicyConfig` / `TimedObservation` /
+`TimedAction` payloads (LeRobot's `RobotClient` works against it unchanged), with
+
+- any policy type LeRobot's factory knows, plugins included (registered at start);
+- per-client state keyed by the gRPC peer (the client's connection: robot processes have their own;
+  several channels inside one process need `grpc.use_local_subchannel_pool`): its own observation
+  queue, features, chunk length and last processed observation; a checkpoint is loaded once and
+  shared by the clients that name it;
+- inference serialised by one lock (one model, one set of cores), through LeRobot's own
+  `_predict_action_chunk` (pre-processor, `predict_action_chunk`, post-processor, timestamps);
+- at most `max_clients` clients (a further `Ready` is refused with RESOURCE_EXHAUSTED); a client
+  that disconnects mid-request costs its own reply only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pickle  # nosec: LeRobot's protocol pickles its payloads; serve on trusted networks only
+import threading
+from concurrent import futures
+from dataclasses import dataclass, field
+from queue import Empty, Queue
+
+import grpc
+from lerobot.async_inference.configs import PolicyServerConfig
+from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, observations_similar
+from lerobot.async_inference.policy_server import PolicyServer
+from lerobot.transport import services_pb2, services_pb2_grpc
+from lerobot.transport.utils import receive_bytes_in_chunks
+
+
+@dataclass
+class ClientState:
+    """What LeRobot's server keeps on `self`, per robot client."""
+
+    queue: Queue = field(default_factory=lambda: Queue(maxsize=1))
+    spec: RemotePolicyConfig | None = None
+    loaded: tuple | None = None  # (policy, preprocessor, postprocessor)
+    predicted: set = field(default_factory=set)
+    last_processed: TimedObservation | None = None
+
+
+class RetoVLAPolicyServer(PolicyServer):
+    """LeRobot's `PolicyServer` with per-client state and plugin policies (see the module docstring)."""
+
+    def __init__(self, config: PolicyServerConfig, max_clients: int = 16):
+        super().__init__(config)
+        from lerobot.utils.import_utils import register_third_party_plugins
+
+        register_third_party_plugins()
+        self.max_clients = max_clients
+        self.clients: dict[str, ClientState] = {}
+        self.loaded: dict[tuple, tuple] = {}
+        self._clients_lock = threading.Lock()
+        self._inference_lock = threading.Lock()
+        self._load_lock = threading.Lock()
+
+    def _client(self, context) -> ClientState:
+        state = self.clients.get(context.peer())
+        if state is None:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first (LeRobot's client handshake)")
+        return state
+
+    def Ready(self, request, context):  # noqa: N802
+        peer = context.peer()
+        with self._clients_lock:
+            if peer not in self.clients and len(self.clients) >= self.max_clients:
+                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"server full ({self.max_clients} clients)")
+            self.clients[peer] = ClientState()  # a reconnecting client starts afresh; others are untouched
+        self.logger.info(f"Client {peer} ready ({len(self.clients)} connected)")
+        return services_pb2.Empty()
+
+    def SendPolicyInstructions(self, request, context):  # noqa: N802
+        from lerobot.policies import get_policy_class, make_pre_post_processors
+
+        state = self._client(context)
+        spec = pickle.loads(request.data)  # nosec
+        if not isinstance(spec, RemotePolicyConfig):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"expected a RemotePolicyConfig; got {type(spec).__name__}")
+        key = (spec.policy_type, str(spec.pretrained_name_or_path), spec.device, tuple(sorted(spec.rename_map.items())))
+        with self._load_lock:
+            if key not in self.loaded:
+                try:
+                    policy = get_policy_class(spec.policy_type).from_pretrained(spec.pretrained_name_or_path)
+                except Exception as err:  # unknown type, missing or broken checkpoint: that client's error only
+                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"cannot load {spec.policy_type!r} policy: {err}")
+                policy.to(spec.device)
+                device = {"device": spec.device}
+                pre, post = make_pre_post_processors(
+                    policy.config,
+                    pretrained_path=spec.pretrained_name_or_path,
+                    preprocessor_overrides={
+                        "device_processor": device,
+                        "rename_observations_processor": {"rename_map": spec.rename_map},
+                    },
+                    postprocessor_overrides={"device_processor": device},
+                )
+                self.loaded[key] = (policy, pre, post)
+        state.spec, state.loaded = spec, self.loaded[key]
+        self.logger.info(f"Client {context.peer()}: {spec.policy_type} from {spec.pretrained_name_or_path}")
+        return services_pb2.Empty()
+
+    def SendObservations(self, request_iterator, context):  # noqa: N802
+        state = self._client(context)
+        received = receive_bytes_in_chunks(request_iterator, None, threading.Event(), self.logger)
+        if received is None:  # the client went away mid-stream
+            return services_pb2.Empty()
+        try:
+            obs = pickle.loads(received)  # nosec
+        except Exception as err:  # a stream cut short: that request fails, the server goes on
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"incomplete observation ({err})")
+        if not isinstance(obs, TimedObservation):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"expected a TimedObservation; got {type(obs).__name__}")
+        if self._accept(state, obs):
+            if state.queue.full():
+                with contextlib.suppress(Empty):
+                    state.queue.get_nowait()  # only the latest observation is worth an inference
+            state.queue.put(obs)
+        return services_pb2.Empty()
+
+    def _accept(self, state: ClientState, obs: TimedObservation) -> bool:
+        """LeRobot's filter, per client: must_go, or new and not too similar to the last one processed."""
+        if obs.must_go or state.last_processed is None:
+            return True
+        if obs.get_timestep() in state.predicted:
+            return False
+        return not observations_similar(obs, state.last_processed, lerobot_features=state.spec.lerobot_features)
+
+    def GetActions(self, request, context):  # noqa: N802
+        state = self._client(context)
+        if state.loaded is None:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before asking for actions")
+        try:
+            obs = state.queue.get(timeout=self.config.obs_queue_timeout)
+        except Empty:
+            return services_pb2.Empty()
+        state.predicted.add(obs.get_timestep())
+        with self._inference_lock:  # LeRobot's pipeline reads these off `self`
+            self.policy, self.preprocessor, self.postprocessor = state.loaded
+            self.lerobot_features, self.actions_per_chunk = state.spec.lerobot_features, state.spec.actions_per_chunk
+            chunk = self._predict_action_chunk(obs)
+            state.last_processed = self.last_processed_obs
+        return services_pb2.Actions(data=pickle.dumps(chunk))  # nosec
+
+
+def serve(
+    host: str = "127.0.0.1", port: int = 8080, max_clients: int = 16, workers: int = 32, obs_queue_timeout: float = 2.0
+) -> tuple[grpc.Server, RetoVLAPolicyServer]:
+    """Start the server (non-blocking); returns (grpc server, servicer). `server.stop(0)` ends it."""
+    # LeRobot's config refuses port 0 ("any free port"); it only describes the server, the bind is below
+    config = PolicyServerConfig(host=host, port=port or 8080, obs_queue_timeout=obs_queue_timeout)
+    servicer = RetoVLAPolicyServer(config, max_clients=max_clients)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
+    bound = server.add_insecure_port(f"{host}:{port}")
+    if bound == 0:
+        raise RuntimeError(f"cannot listen on {host}:{port} (in use?); pick another --port.")
+    server.start()
+    servicer.port = bound
+    return server, servicer
