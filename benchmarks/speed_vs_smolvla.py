@@ -91,10 +91,12 @@ def fields(shape: str, cameras: int, device: str) -> dict:
 
 
 def build_models(shape: str, cameras: int, dtype: str, device: str, names=("smolvla", "last", "all", "k0")) -> dict:
-    """The policies of one configuration; every RetoVLA one carries SmolVLA's weights (registers new)."""
+    """The policies of one configuration; with SmolVLA among them, every RetoVLA one carries its weights
+    (the registers are new). Only the named ones are built (the peak-RSS worker builds one)."""
     torch.manual_seed(0)
-    smol = SmolVLAPolicy(SmolVLAConfig(**fields(shape, cameras, device)))
-    models = {"smolvla": smol}
+    models = {}
+    if "smolvla" in names:
+        models["smolvla"] = SmolVLAPolicy(SmolVLAConfig(**fields(shape, cameras, device)))
     settings = {"last": (2, "last"), "all": (2, "all"), "k0": (0, "last")}
     for name in names:
         if name == "smolvla":
@@ -103,10 +105,10 @@ def build_models(shape: str, cameras: int, dtype: str, device: str, names=("smol
         reto = RetoVLAPolicy(
             RetoVLAConfig(**fields(shape, cameras, device), num_register_tokens=k, register_layers=layers)
         )
-        missing, unexpected = reto.load_state_dict(smol.state_dict(), strict=False)
-        assert not unexpected and all(m.startswith("model.spatial_aggregator") or "register" in m for m in missing)
+        if "smolvla" in models:
+            missing, unexpected = reto.load_state_dict(models["smolvla"].state_dict(), strict=False)
+            assert not unexpected and all(m.startswith(("model.spatial_aggregator", "model.register")) for m in missing)
         models[name] = reto
-    models = {n: m for n, m in models.items() if n in names}
     for model in models.values():
         if dtype == "bf16":  # as LeRobot loads a pretrained VLM (torch_dtype="bfloat16"); the expert stays fp32
             model.model.vlm_with_expert.vlm.to(torch.bfloat16)
@@ -179,6 +181,25 @@ def params(model) -> dict:
     }
 
 
+def _flop_mapping() -> dict:
+    """FLOP formulas torch's counter lacks on CPU: its flash SDPA kernel and MKL's packed linear."""
+
+    def sdpa(query, key, value, *args, out_shape=None, **kwargs):  # QK^T and PV; GQA heads counted per query head
+        b, h, s_q, d = query
+        return 2 * b * h * s_q * key[-2] * d + 2 * b * h * s_q * key[-2] * value[-1]
+
+    def mkl_linear(x, packed, weight, *args, out_shape=None, **kwargs):
+        rows = 1
+        for d in x[:-1]:
+            rows *= d
+        return 2 * rows * weight[0] * weight[1]
+
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: sdpa}
+    if hasattr(torch.ops.mkl, "_mkl_linear"):
+        mapping[torch.ops.mkl._mkl_linear] = mkl_linear
+    return mapping
+
+
 def chunk_flops(model, variant: str, obs: dict) -> int:
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -189,7 +210,7 @@ def chunk_flops(model, variant: str, obs: dict) -> int:
     for p in trainable:  # FlopCounterMode's module tracker hooks autograd on any tensor that requires grad
         p.requires_grad_(False)
     try:
-        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        with torch.no_grad(), FlopCounterMode(display=False, custom_mapping=_flop_mapping()) as counter:
             model.select_action(obs)
     finally:
         for p in trainable:
@@ -281,24 +302,36 @@ def bench_config(shape: str, cameras: int, dtype: str, reps: int, device: str) -
         out["variants"][variant] = row
 
     out["flops_per_new_chunk"] = {
-        v: chunk_flops(models[MODEL_OF[v]], v, obs) for v in ("smolvla", "retovla K=2 last", "retovla K=2 all")
+        v: chunk_flops(models[MODEL_OF[v]], v, obs)
+        for v in ("smolvla", "retovla K=2 last, LeRobot path", "retovla K=2 last", "retovla K=2 all")
     }
     del models, optims
     return out
 
 
+def _rss_gib() -> float:
+    """This process's peak RSS. VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the parent
+    across fork and exec, so a child started by a big parent would report the parent's peak."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
 def rss_worker(shape: str, cameras: int, dtype: str, model: str, device: str) -> dict:
-    """Peak RSS of a fresh process: build one policy, one new chunk, one training step at batch 8."""
+    """Peak RSS of a fresh process: build one policy, one new chunk, one training step at batch 8
+    (the peak after each stage, so the inference footprint is visible apart from training's)."""
     policy = build_models(shape, cameras, dtype, device, names=(model,))[model]
-    new_chunk_ms(
-        policy,
-        "smolvla" if model == "smolvla" else f"retovla K=2 {model}",
-        observation(shape, cameras, 1, device, False),
-        device,
-    )
+    built = _rss_gib()
+    variant = "smolvla" if model == "smolvla" else f"retovla K=2 {model}"
+    new_chunk_ms(policy, variant, observation(shape, cameras, 1, device, False), device)
+    inference = _rss_gib()
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
     train_step_ms(policy, optimizer, observation(shape, cameras, 8, device, True, seed=1), device)
-    return {"peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+    return {"after_build_gib": built, "after_new_chunk_gib": inference, "peak_rss_gib": _rss_gib()}
 
 
 def peak_rss(shape: str, cameras: int, dtype: str, threads: int, device: str) -> dict:
@@ -314,7 +347,9 @@ def peak_rss(shape: str, cameras: int, dtype: str, threads: int, device: str) ->
         ]
         cmd += ["--device", device]
         done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        out[model] = json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_gib"]
+        stages = json.loads(done.stdout.strip().splitlines()[-1])
+        out[model] = stages["peak_rss_gib"]
+        out[f"{model} stages"] = stages
     return out
 
 
@@ -386,6 +421,43 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def static(configs: list, args) -> None:
+    """FLOPs per new chunk (both code paths), parameters and per-stage peak RSS, without timing."""
+    rows = []
+    for shape, cameras, dtype in configs:
+        models = build_models(shape, cameras, dtype, args.device, names=("smolvla", "last"))
+        obs = observation(shape, cameras, 1, args.device, with_action=False)
+        flops = {
+            v: chunk_flops(models[MODEL_OF[v]], v, obs)
+            for v in ("smolvla", "retovla K=2 last, LeRobot path", "retovla K=2 last")
+        }
+        del models
+        rss = peak_rss(shape, cameras, dtype, args.threads, args.device)
+        rows.append({"shape": shape, "cameras": cameras, "dtype": dtype, "flops_per_new_chunk": flops, "rss": rss})
+        print(rows[-1], flush=True)
+    out = Path(args.out).with_name(Path(args.out).stem + "_static.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": machine(args.device), "threads": args.threads, "configs": rows}, indent=2))
+    lines = [
+        f"Machine: {machine(args.device)}; {args.threads} threads. Peak RSS (VmHWM) of a fresh process per policy.",
+        "",
+        "| shape | cams | VLM dtype | GFLOP per new chunk: SmolVLA / RetoVLA K=2 (LeRobot path) / (fast path) "
+        "| policy | RSS after build GiB | after a new chunk | after a train step (batch 8) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        f = r["flops_per_new_chunk"]
+        gf = " / ".join(f"{f[v] / 1e9:.1f}" for v in ("smolvla", "retovla K=2 last, LeRobot path", "retovla K=2 last"))
+        for model in TRAINED:
+            st = r["rss"][f"{model} stages"]
+            lines.append(
+                f"| {r['shape']} | {r['cameras']} | {r['dtype']} | {gf} | {model} | {st['after_build_gib']:.2f} | "
+                f"{st['after_new_chunk_gib']:.2f} | {st['peak_rss_gib']:.2f} |"
+            )
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shapes", default="full,tiny", help="comma-separated: full, tiny (default: both)")
@@ -396,6 +468,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--no-rss", action="store_true", help="skip the per-policy peak-RSS subprocesses")
     parser.add_argument("--out", default="runs/bench/speed_vs_smolvla.json", help="results JSON (+ .md beside)")
+    parser.add_argument(
+        "--static", action="store_true", help="no timing: FLOPs, parameters, peak RSS only (to *_static.json)"
+    )
     parser.add_argument("--rss-worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -420,6 +495,9 @@ def main() -> None:
             configs.append(("tiny", 1, "fp32"))
             continue
         configs += [(shape, int(c), d) for d in args.dtypes.split(",") for c in args.cameras.split(",")]
+    if args.static:
+        static(configs, args)
+        return
     for shape, cameras, dtype in configs:
         print(f"{shape}, {cameras} camera(s), VLM {dtype} ...", flush=True)
         config = bench_config(shape, cameras, dtype, args.reps, args.device)

@@ -1,6 +1,7 @@
 """Served inference over LeRobot's async-inference gRPC protocol (issue 8, part 4)."""
 
 import pickle
+import time
 
 import grpc
 import pytest
@@ -82,14 +83,13 @@ def test_handshake_errors_are_per_client(server, checkpoint, tmp_path):
     assert ok["answered"] == 1
 
 
-def test_client_limit(checkpoint):
+def test_client_limit_and_idle_clients_making_room(checkpoint):
     from lerobot.transport import services_pb2, services_pb2_grpc
 
     from retovla.serving import serve
-
-    grpc_server, servicer = serve(port=0, max_clients=2)
     from retovla.serving_load import channel as connect
 
+    grpc_server, servicer = serve(port=0, max_clients=2, idle_timeout_s=0.5)
     channels = [connect(servicer.port) for _ in range(3)]
     try:
         for channel in channels[:2]:
@@ -97,6 +97,9 @@ def test_client_limit(checkpoint):
         with pytest.raises(grpc.RpcError) as err:
             services_pb2_grpc.AsyncInferenceStub(channels[2]).Ready(services_pb2.Empty(), timeout=10)
         assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        time.sleep(0.7)  # both are silent now: a new client takes their room
+        services_pb2_grpc.AsyncInferenceStub(channels[2]).Ready(services_pb2.Empty(), timeout=10)
+        assert len(servicer.clients) == 1
     finally:
         for channel in channels:
             channel.close()

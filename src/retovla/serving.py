@@ -15,7 +15,8 @@ RPC handlers: the same messages and the same pickled `RemotePolicyConfig` / `Tim
 - inference serialised by one lock (one model, one set of cores), through LeRobot's own
   `_predict_action_chunk` (pre-processor, `predict_action_chunk`, post-processor, timestamps);
 - at most `max_clients` clients (a further `Ready` is refused with RESOURCE_EXHAUSTED); a client
-  that disconnects mid-request costs its own reply only.
+  that cancels or disconnects mid-request is forgotten at once (no inference is spent on it if it had
+  not started) and costs its own reply only; clients idle for `idle_timeout_s` make room for new ones.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import pickle  # nosec: LeRobot's protocol pickles its payloads; serve on trusted networks only
 import threading
+import time
 from concurrent import futures
 from dataclasses import dataclass, field
 from queue import Empty, Queue
@@ -44,13 +46,15 @@ class ClientState:
     loaded: tuple | None = None  # (policy, preprocessor, postprocessor)
     predicted: set = field(default_factory=set)
     last_processed: TimedObservation | None = None
+    last_seen: float = field(default_factory=time.monotonic)
 
 
 class RetoVLAPolicyServer(PolicyServer):
     """LeRobot's `PolicyServer` with per-client state and plugin policies (see the module docstring)."""
 
-    def __init__(self, config: PolicyServerConfig, max_clients: int = 16):
+    def __init__(self, config: PolicyServerConfig, max_clients: int = 16, idle_timeout_s: float = 30.0):
         super().__init__(config)
+        self.idle_timeout_s = idle_timeout_s
         from lerobot.utils.import_utils import register_third_party_plugins
 
         register_third_party_plugins()
@@ -65,11 +69,17 @@ class RetoVLAPolicyServer(PolicyServer):
         state = self.clients.get(context.peer())
         if state is None:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first (LeRobot's client handshake)")
+        state.last_seen = time.monotonic()
         return state
 
     def Ready(self, request, context):  # noqa: N802
         peer = context.peer()
         with self._clients_lock:
+            if peer not in self.clients and len(self.clients) >= self.max_clients:
+                # gRPC tells no one when a connection closes: make room from clients idle for a while
+                idle = [p for p, c in self.clients.items() if time.monotonic() - c.last_seen > self.idle_timeout_s]
+                for p in idle:
+                    del self.clients[p]
             if peer not in self.clients and len(self.clients) >= self.max_clients:
                 context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"server full ({self.max_clients} clients)")
             self.clients[peer] = ClientState()  # a reconnecting client starts afresh; others are untouched
@@ -136,26 +146,44 @@ class RetoVLAPolicyServer(PolicyServer):
         state = self._client(context)
         if state.loaded is None:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before asking for actions")
+        peer, replied = context.peer(), threading.Event()
+
+        def on_end():  # the RPC ended before our reply: the client cancelled or disconnected
+            if not replied.is_set():
+                with self._clients_lock:
+                    if self.clients.get(peer) is state:
+                        del self.clients[peer]  # it does Ready again when it comes back
+
+        context.add_callback(on_end)
         try:
             obs = state.queue.get(timeout=self.config.obs_queue_timeout)
         except Empty:
+            replied.set()
             return services_pb2.Empty()
         state.predicted.add(obs.get_timestep())
         with self._inference_lock:  # LeRobot's pipeline reads these off `self`
+            if not context.is_active():  # gone while it waited: spend no inference on it
+                return services_pb2.Empty()
             self.policy, self.preprocessor, self.postprocessor = state.loaded
             self.lerobot_features, self.actions_per_chunk = state.spec.lerobot_features, state.spec.actions_per_chunk
             chunk = self._predict_action_chunk(obs)
             state.last_processed = self.last_processed_obs
+        replied.set()
         return services_pb2.Actions(data=pickle.dumps(chunk))  # nosec
 
 
 def serve(
-    host: str = "127.0.0.1", port: int = 8080, max_clients: int = 16, workers: int = 32, obs_queue_timeout: float = 2.0
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    max_clients: int = 16,
+    workers: int = 32,
+    obs_queue_timeout: float = 2.0,
+    idle_timeout_s: float = 30.0,
 ) -> tuple[grpc.Server, RetoVLAPolicyServer]:
     """Start the server (non-blocking); returns (grpc server, servicer). `server.stop(0)` ends it."""
     # LeRobot's config refuses port 0 ("any free port"); it only describes the server, the bind is below
     config = PolicyServerConfig(host=host, port=port or 8080, obs_queue_timeout=obs_queue_timeout)
-    servicer = RetoVLAPolicyServer(config, max_clients=max_clients)
+    servicer = RetoVLAPolicyServer(config, max_clients=max_clients, idle_timeout_s=idle_timeout_s)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers))
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
     bound = server.add_insecure_port(f"{host}:{port}")
