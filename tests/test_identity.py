@@ -123,6 +123,7 @@ def test_fast_path_follows_weight_updates_and_the_bf16_option(tiny_vlm):
     assert (actions(True) - actions(False)).abs().max() <= 1e-5
     optimizer = torch.optim.SGD(policy.parameters(), lr=0.5)
     policy.train()
+    assert not any(hasattr(m, "_retovla_packed") for m in policy.modules())  # training frees the packed copies
     policy.forward(make_batch(cameras=2))[0].backward()
     optimizer.step()  # in-place weight update: the packed copies are stale now
     after_fast, after_slow = actions(True), actions(False)

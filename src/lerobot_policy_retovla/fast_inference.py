@@ -88,6 +88,14 @@ def linear(module: torch.nn.Linear, x: Tensor, dtype: torch.dtype | None = None)
     return torch.ops.mkl._mkl_linear(x, cached[1], weight.detach(), module.bias, rows)
 
 
+def release(model: torch.nn.Module) -> None:
+    """Drop the packed / cast weight copies (about the expert's size again); they are remade on demand."""
+    for module in model.modules():
+        for name in ("_retovla_packed", "_retovla_cast"):
+            if hasattr(module, name):
+                delattr(module, name)
+
+
 def mlp(module, x: Tensor, dtype: torch.dtype | None = None) -> Tensor:
     """A transformers Llama MLP, down(act(gate(x)) * up(x)), with `linear`."""
     hidden = module.act_fn(linear(module.gate_proj, x, dtype)) * linear(module.up_proj, x, dtype)

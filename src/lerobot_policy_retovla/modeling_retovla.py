@@ -28,7 +28,7 @@ from lerobot.utils.import_utils import require_package
 from torch import Tensor
 
 from .configuration_retovla import RetoVLAConfig
-from .fast_inference import ChunkPlan, sdpa_attention
+from .fast_inference import ChunkPlan, release, sdpa_attention
 from .registers import RegisterInjection, SpatialContextAggregator, append_registers
 from .validation import check_batch
 
@@ -225,6 +225,12 @@ class RetoVLAPolicy(SmolVLAPolicy):
         if self.model.register_injection is not None:
             loss_dict["register_gate"] = self.register_gate.item()
         return loss, loss_dict
+
+    def train(self, mode: bool = True):
+        """nn.Module.train; entering training also frees the fast path's packed weight copies."""
+        if mode:
+            release(self)
+        return super().train(mode)
 
     def _training_noise_and_time(self, batch: dict[str, Tensor], noise, time) -> tuple[Tensor, Tensor]:
         """a_1 ~ N(0, I) (B x chunk x max_action_dim) and t (B), by LeRobot's own samplers, from the
