@@ -158,7 +158,8 @@ class RetoVLAFlowMatching(VLAFlowMatching):
 
     # ------------------------------------------------------------------ fast inference
     def _fast(self) -> bool:
-        return self.config.fast_inference and not self.training
+        # RTC guidance differentiates the flow step with respect to x_t: LeRobot's path, which autograd knows
+        return self.config.fast_inference and not self.training and not self._rtc_enabled()
 
     def sample_actions(self, images, img_masks, lang_tokens, lang_masks, state, noise=None, **kwargs) -> Tensor:
         """LeRobot's sampling loop; with `fast_inference`, SDPA in the prefix pass and planned flow steps."""
