@@ -62,7 +62,7 @@ def test_handshake_errors_are_per_client(server, checkpoint, tmp_path):
     from lerobot.async_inference.helpers import RemotePolicyConfig
     from lerobot.transport import services_pb2, services_pb2_grpc
 
-    from retovla.serving_load import lerobot_features
+    from retovla.serving_load import lerobot_features, run_load_test
 
     features, _ = lerobot_features(checkpoint)
     from retovla.serving_load import channel as connect
@@ -77,9 +77,7 @@ def test_handshake_errors_are_per_client(server, checkpoint, tmp_path):
         with pytest.raises(grpc.RpcError) as err:
             stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(bad)), timeout=60)
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "cannot load" in err.value.details()
-    ok = __import__("retovla.serving_load", fromlist=["run_load_test"]).run_load_test(
-        server.port, checkpoint, clients=1, requests=1, droppers=0
-    )
+    ok = run_load_test(server.port, checkpoint, clients=1, requests=1, droppers=0)
     assert ok["answered"] == 1
 
 
