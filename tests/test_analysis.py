@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from conftest import CHUNK, flow_inputs, make_batch, policy_fields
+from conftest import ACTION_DIM, CHUNK, flow_inputs, make_batch, policy_fields
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.analysis.attention import (
@@ -83,6 +83,9 @@ def test_masses_sum_to_one_and_registers_hold_mass(tiny_vlm):
         baseline.forward(make_batch())
     base = attention_masses(records)
     assert base["M_reg"] == 0.0 and base["M_img"] + base["M_rest"] == pytest.approx(1.0, abs=1e-5)
+    # renormalising over the non-register keys changes nothing without registers and raises M_img with them
+    assert base["M_img_renorm"] == pytest.approx(base["M_img"], abs=1e-6)
+    assert masses["M_img_renorm"] > masses["M_img"]
 
 
 def test_image_mask_marks_exactly_the_image_tokens(tiny_vlm):
@@ -105,7 +108,7 @@ def test_closed_gate_adds_nothing_to_values_but_keeps_mass(tiny_vlm):
     with without_registers(policy):
         v_removed = velocity(policy, batch, noise, time)
     assert not torch.allclose(v_closed, v_removed, atol=1e-6)  # renormalised weights: not the baseline
-    assert v_closed.shape == (2, CHUNK, 32)
+    assert v_closed.shape == (2, CHUNK, ACTION_DIM)  # the trained action dims only, not max_action_dim
 
 
 def test_gate_sweep_action_delta(tiny_vlm):
@@ -135,14 +138,20 @@ def test_register_noise(tiny_vlm):
 
 
 def test_analyze_reports_every_metric(tiny_vlm):
-    from retovla.analysis.run import GATE_VALUES, analyze
+    from retovla.analysis.run import FLOW_TIMES, GATE_VALUES, analyze
 
-    result = analyze(make_policy(tiny_vlm, gate_init=0.0), make_batch(with_action=False))
+    assert 0.5 in FLOW_TIMES and len(FLOW_TIMES) >= 5  # the published grid (a short one here, for speed)
+    result = analyze(make_policy(tiny_vlm, gate_init=0.0), make_batch(with_action=False), times=(0.1, 0.5, 0.9))
     assert set(result["gate_sweep_action_delta"]) == set(GATE_VALUES)
+    # Delta A at t = 0.5 (the *_action_delta keys) and per t of the grid, and their mean over the grid
+    assert set(result["action_delta_by_time"]) == {0.1, 0.5, 0.9} and result["action_dims"] == ACTION_DIM
+    over, by_t = result["action_delta_mean_over_times"], result["action_delta_by_time"]
+    assert over["noise"] == pytest.approx(sum(d["noise"] for d in by_t.values()) / 3)
+    assert by_t[0.5]["noise"] == result["noise_action_delta"] and by_t[0.1]["noise"] != by_t[0.9]["noise"]
     assert result["gate_sweep_action_delta"][0.5] == pytest.approx(0.0, abs=1e-6)  # the learned sigmoid(g)
     assert result["noise_action_delta"] > 0 and result["no_registers_action_delta"] > 0
     assert result["masses"]["M_reg"] > 0 and result["velocity_norm"] > 0
-    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False))
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False), times=(0.5,))
     assert base["masses"]["M_reg"] == 0.0 and "gate_sweep_action_delta" not in base
 
 
@@ -176,7 +185,7 @@ def test_analysis_plots(tiny_vlm, tmp_path):
     from retovla.analysis.plots import plot_analysis
     from retovla.analysis.run import analyze
 
-    result = analyze(make_policy(tiny_vlm, register_layers="all"), make_batch(with_action=False))
+    result = analyze(make_policy(tiny_vlm, register_layers="all"), make_batch(with_action=False), times=(0.5,))
     result["rollouts"] = {
         "by_outcome": {
             "failure": {"episodes": 2, "M_reg_mean": 0.1, "M_reg_std": 0.01, "M_img_mean": 0.5, "M_img_std": 0.05}
@@ -229,10 +238,13 @@ def test_delta_image_mass_per_episode():
     from retovla.analysis.run import compare_with_baseline
 
     def result(m_img):
+        mean = {"M_img": sum(m_img) / len(m_img), "M_img_renorm": sum(m_img) / len(m_img), "M_reg": 0.0}
+        maps = {"cam": {"grid": 1, "mean": [mean["M_img"]]}}
         return {
-            "masses": {"M_img": sum(m_img) / len(m_img), "layers": {3: {"M_img": sum(m_img) / len(m_img)}}},
-            "per_frame": {"M_img": m_img},
-            "maps": {"cam": {"grid": 1, "mean": [sum(m_img) / len(m_img)]}},
+            "masses": {**mean, "layers": {3: mean}},
+            "per_frame": {"M_img": m_img, "M_img_renorm": m_img},
+            "maps": maps,
+            "maps_renorm": maps,
         }
 
     base, reto = result([0.6, 0.6, 0.5, 0.5, 0.4]), result([0.5, 0.55, 0.55, 0.45, 0.3])
@@ -242,3 +254,98 @@ def test_delta_image_mass_per_episode():
     assert [e["delta_M_img"] for e in c["per_episode"]] == pytest.approx([0.075, 0.0, 0.1])
     assert c["episodes_positive"] == 2 and c["delta_M_img"] == pytest.approx(0.05)
     assert c["layers"][3] == pytest.approx(0.05) and 0 < c["wilcoxon_p"] <= 1
+
+
+def test_action_delta_ignores_the_untrained_action_rows(tiny_vlm, monkeypatch):
+    """LeRobot's loss trains the first A = action_feature dims only; Delta A must not see the other rows
+    of action_out_proj (they keep their random init), but must see a change of a real row."""
+    from retovla.analysis import run
+    from retovla.analysis.run import action_deltas
+
+    monkeypatch.setattr(run, "GATE_VALUES", (0.0,))  # one gate value is enough here (speed)
+    policy = make_policy(tiny_vlm, gate_init=1.0)
+    policy.eval()
+    batch, noise = make_batch(), flow_inputs()[0]
+    before = action_deltas(policy, batch, noise, 0.5, size=2)
+    proj = policy.model.action_out_proj
+    with torch.no_grad():
+        proj.weight[ACTION_DIM:] = 10 * torch.randn_like(proj.weight[ACTION_DIM:])
+        proj.bias[ACTION_DIM:] = 10 * torch.randn_like(proj.bias[ACTION_DIM:])
+    padded = action_deltas(policy, batch, noise, 0.5, size=2)
+    for key in ("velocity_norm", "gate_sweep", "noise", "no_registers"):
+        assert padded[key] == before[key]  # bit-identical
+    assert padded["all_dims"]["noise"] != before["all_dims"]["noise"]  # the old measure saw them
+    with torch.no_grad():
+        proj.weight[0] += 0.5 * torch.randn_like(proj.weight[0])
+    changed = action_deltas(policy, batch, noise, 0.5, size=2)
+    assert changed["noise"] != before["noise"] and changed["gate_sweep"][0.0] != before["gate_sweep"][0.0]
+
+
+def _constructed(image: list[float], registers: list[float], k: int) -> dict:
+    """Analysis result of frames with a constructed attention pattern: per frame, 4 image keys share
+    `image`, 2 other keys share 1 - image - registers, k register keys share `registers`."""
+    from retovla.analysis.attention import attention_masses, attention_record, patch_attention, sample_masses
+    from retovla.analysis.maps import mean_maps
+
+    rows = []
+    for img, reg in zip(image, registers, strict=True):
+        rest = 1 - img - reg
+        rows.append([img / 4] * 4 + [rest / 2] * 2 + ([reg / k] * k if k else []))
+    alpha = torch.tensor(rows)[:, None, None, :]  # B x H x Q x L
+    record = attention_record(3, alpha, k, torch.tensor([0, 0, 0, 0, -1, -1]))
+    maps = {c: mean_maps({"cam": patch_attention([record], c)[0]}) for c in (False, True)}
+    per_frame = {name: v.tolist() for name, v in sample_masses([record]).items()}
+    return {
+        "masses": attention_masses([record]),
+        "per_frame": per_frame,
+        "maps": maps[False],
+        "maps_renorm": maps[True],
+    }
+
+
+def test_renormalised_image_mass_separates_the_softmax_share():
+    """Registers that only join the softmax scale every weight by (1 - M_reg): the raw Delta M_img is
+    positive, the renormalised one is 0. Registers that also take the image's share: both positive."""
+    from retovla.analysis.report import reading
+    from retovla.analysis.run import compare_with_baseline
+
+    image = [0.6, 0.5, 0.7, 0.55, 0.65, 0.45]
+    reg = [0.10, 0.20, 0.05, 0.15, 0.10, 0.12]
+    base = _constructed(image, [0.0] * 6, k=0)
+    softmax_only = _constructed([i * (1 - r) for i, r in zip(image, reg, strict=True)], reg, k=2)
+    c = compare_with_baseline(softmax_only, base, episode_index=list(range(6)))
+    assert c["per_frame"] == pytest.approx([i * r for i, r in zip(image, reg, strict=True)])
+    assert c["episodes_positive"] == 6 and c["wilcoxon_p"] < 0.05
+    assert c["renorm"]["per_frame"] == pytest.approx([0.0] * 6, abs=1e-6)
+    assert c["renorm"]["delta_M_img"] == pytest.approx(0.0, abs=1e-6)
+    # the expectation from layer means, M_img(base) x (1 - M_reg), is near the measured mean of products
+    assert c["softmax_only_M_img"][3] == pytest.approx(softmax_only["masses"]["M_img"], abs=5e-3)
+    # every patch loses raw attention, none loses renormalised attention
+    assert all(d < 0 for d in c["maps"]["cam"]["difference"])
+    assert c["maps_renorm"]["cam"]["difference"] == pytest.approx([0.0] * 4, abs=1e-6)
+    assert "does not support the paper's reading" in reading(c)
+
+    taken = _constructed([i * (1 - r) - 0.05 for i, r in zip(image, reg, strict=True)], reg, k=2)
+    c = compare_with_baseline(taken, base, episode_index=list(range(6)))
+    assert c["renorm"]["episodes_positive"] == 6 and c["renorm"]["wilcoxon_p"] < 0.05
+    assert 0 < c["renorm"]["delta_M_img"] < c["delta_M_img"]
+    assert "which is what the paper's reading needs" in reading(c)
+
+
+def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
+    from retovla.analysis.plots import plot_analysis
+    from retovla.analysis.report import write_analysis_report
+    from retovla.analysis.run import analyze, compare_with_baseline
+
+    batch = make_batch(batch_size=3, with_action=False)
+    result = analyze(make_policy(tiny_vlm, gate_init=1.0), batch, times=(0.8,))
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), batch, times=(0.8,))
+    result |= {"checkpoint": "reto", "registers": 2, "baseline": base | {"checkpoint": "base", "registers": 0}}
+    c = result["comparison"] = compare_with_baseline(result, base, episode_index=[0, 1, 2])
+    # same seed, so the same weights but for the registers: the raw Delta is the softmax's share alone
+    assert abs(c["renorm"]["delta_M_img"]) < 1e-5 < c["delta_M_img"]
+    assert set(result["action_delta_by_time"]) == {0.5, 0.8}  # t = 0.5 always, beside the grid
+    assert result["action_delta_mean_over_times"]["times"] == [0.8]
+    text = write_analysis_report(result, plot_analysis(result, tmp_path), tmp_path).read_text()
+    assert "mean over t ∈ {0.8}" in text and "Which supports the paper's reading" in text
+    assert "Renormalised ΔM_img" in text and f"the {ACTION_DIM} action dimensions" in text

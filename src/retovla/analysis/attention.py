@@ -6,6 +6,15 @@
   Delta M_img = M_img(baseline) - M_img(RetoVLA)
   Delta A = || v_t - v_hat_t ||_2     (action delta at fixed noise and time)
 
+Two choices of ours, not the paper's (issue 16):
+  * Delta A is taken over the dataset's action dimensions only (config.action_feature.shape[0]), not
+    all max_action_dim outputs: LeRobot's loss trains only those, the other rows of action_out_proj
+    keep their random init.
+  * beside the paper's M_img, M_img renormalised over the non-register keys,
+        M_img^renorm = 1/(N_q H L) sum_l,h,i [ sum_{j in K_img} alpha_ij / (1 - sum_{j in K_reg} alpha_ij) ],
+    i.e. M_img / (1 - M_reg) per query and head. Appending K register keys to a softmax scales every
+    other weight by (1 - M_reg) even if the registers take over nothing; M_img^renorm removes that.
+
 Attention is captured through `RetoVLMWithExpertModel.attention_recorder`; off, it costs nothing.
 Note on eq. 2-3: sigmoid(g) = 0 makes K_reg = 0, so the register logits are 0, not -inf: the
 registers keep attention mass and renormalise the other weights, while adding nothing to the
@@ -38,26 +47,15 @@ def attention_weights(mask: Tensor, query: Tensor, keys: Tensor, num_heads: int)
 def capture_cross_attention(policy) -> Iterator[list[dict]]:
     """Records the expert's cross-attention of every layer (and flow step) run inside the block.
 
-    Each record keeps alpha reduced over heads and queries (the sums of eq. M_reg / M_img commute
-    with that mean), so long rollouts of the full model stay small:
-      layer; key_mass (B x L): 1/(H N_q) sum_h sum_i alpha_ij; num_registers (the last K keys);
-      camera_index (L_prefix long, -1 = not an image patch); image_mask (L_prefix bool).
+    Each record keeps alpha reduced over heads and queries (see `attention_record`), so long
+    rollouts of the full model stay small.
     """
     vlm = policy.model.vlm_with_expert
     records: list[dict] = []
 
     def recorder(layer, mask, query, keys, values, num_registers):
         alpha = attention_weights(mask, query, keys, vlm.num_attention_heads).detach()
-        camera = vlm.prefix_camera_index
-        records.append(
-            {
-                "layer": layer,
-                "key_mass": alpha.mean(dim=(1, 2)),
-                "num_registers": num_registers,
-                "camera_index": camera,
-                "image_mask": camera >= 0,
-            }
-        )
+        records.append(attention_record(layer, alpha, num_registers, vlm.prefix_camera_index))
 
     vlm.attention_recorder = recorder
     try:
@@ -66,19 +64,45 @@ def capture_cross_attention(policy) -> Iterator[list[dict]]:
         vlm.attention_recorder = None
 
 
-def _group_masses(r: dict) -> tuple[Tensor, Tensor, Tensor]:
-    """(M_reg, M_img, M_rest) of one record, each a B vector."""
+def attention_record(layer: int, alpha: Tensor, num_registers: int, camera_index: Tensor) -> dict:
+    """One layer's record from alpha (B x H x Q x L, the last K = num_registers keys the registers).
+
+    The sums of eq. M_reg / M_img commute with the mean over heads and queries, so it keeps:
+      key_mass (B x L): 1/(H N_q) sum_h sum_i alpha_ij;
+      key_mass_non_reg (B x L_prefix): 1/(H N_q) sum_h sum_i alpha_ij / (1 - sum_{j' in K_reg} alpha_ij'),
+        the attention renormalised over the non-register keys (= key_mass[:L_prefix] when K = 0);
+      num_registers; camera_index (L_prefix long, -1 = not an image patch); image_mask (L_prefix bool).
+    """
+    n_vlm = alpha.shape[-1] - num_registers
+    non_reg = alpha[..., :n_vlm].sum(-1, keepdim=True).clamp_min(torch.finfo(alpha.dtype).tiny)  # 1 - M_reg per query
+    return {
+        "layer": layer,
+        "key_mass": alpha.mean(dim=(1, 2)),
+        "key_mass_non_reg": (alpha[..., :n_vlm] / non_reg).mean(dim=(1, 2)),
+        "num_registers": num_registers,
+        "camera_index": camera_index,
+        "image_mask": camera_index >= 0,
+    }
+
+
+MASSES = ("M_reg", "M_img", "M_rest", "M_img_renorm")
+
+
+def _group_masses(r: dict) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(M_reg, M_img, M_rest, M_img_renorm) of one record, each a B vector (names as in MASSES)."""
     mass, k = r["key_mass"], r["num_registers"]
     n_vlm = mass.shape[-1] - k
     image = r["image_mask"][:n_vlm].to(mass.device)
     m_reg = mass[:, n_vlm:].sum(-1)
     m_img = mass[:, :n_vlm][:, image].sum(-1)
     m_rest = mass[:, :n_vlm][:, ~image].sum(-1)  # language, state, special and padded keys
-    return m_reg, m_img, m_rest
+    m_img_renorm = r["key_mass_non_reg"][:, image].sum(-1)  # M_img / (1 - M_reg), per query and head
+    return m_reg, m_img, m_rest, m_img_renorm
 
 
 def attention_masses(records: list[dict]) -> dict:
-    """M_reg, M_img and the rest (language, state, padding), per layer and overall (mean over layers).
+    """M_reg, M_img, the rest (language, state, padding) and M_img_renorm, per layer and overall (mean
+    over layers).
 
     Masses are averaged over samples, heads and queries (and over flow steps when several were
     recorded); records of batches of different sizes are weighted by their sample count.
@@ -86,13 +110,13 @@ def attention_masses(records: list[dict]) -> dict:
     sums: dict[int, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     counts: dict[int, int] = defaultdict(int)
     for r in records:
-        for name, value in zip(("M_reg", "M_img", "M_rest"), _group_masses(r), strict=True):
+        for name, value in zip(MASSES, _group_masses(r), strict=True):
             sums[r["layer"]][name] += value.sum().item()
         counts[r["layer"]] += r["key_mass"].shape[0]
     layers = {
         layer: {name: total / counts[layer] for name, total in masses.items()} for layer, masses in sorted(sums.items())
     }
-    overall = {name: sum(m[name] for m in layers.values()) / len(layers) for name in ("M_reg", "M_img", "M_rest")}
+    overall = {name: sum(m[name] for m in layers.values()) / len(layers) for name in MASSES}
     # with register_layers="last" most layers have no registers; M_reg over the injected ones alone:
     injected = [m["M_reg"] for m in layers.values() if m["M_reg"] > 0]
     overall["M_reg_injected"] = sum(injected) / len(injected) if injected else 0.0
@@ -100,30 +124,38 @@ def attention_masses(records: list[dict]) -> dict:
 
 
 def sample_masses(records: list[dict]) -> dict[str, Tensor]:
-    """M_reg, M_img, M_rest of each sample of the batch (B vectors), averaged over layers and flow steps.
+    """M_reg, M_img, M_rest, M_img_renorm of each sample (B vectors), averaged over layers and flow steps.
 
     All records must come from the same batch (one forward or one chunk's flow steps).
     """
     stacked = [torch.stack(group) for group in zip(*(_group_masses(r) for r in records), strict=True)]
-    return {name: values.mean(0) for name, values in zip(("M_reg", "M_img", "M_rest"), stacked, strict=True)}
+    return {name: values.mean(0) for name, values in zip(MASSES, stacked, strict=True)}
 
 
-def patch_attention(records: list[dict]) -> list[Tensor]:
+def patch_attention(records: list[dict], renormalised: bool = False) -> list[Tensor]:
     """Per camera, the attention mass on each of its image patches (B x N_img, row-major patch order),
     averaged over layers and flow steps: the spatial attention map of Fig. 7a-b. Sums over patches to
-    that camera's share of M_img."""
+    that camera's share of M_img (of M_img_renorm with `renormalised`)."""
+    key = "key_mass_non_reg" if renormalised else "key_mass"
     camera = records[0]["camera_index"]
     cameras = int(camera.max().item()) + 1
     maps = []
     for c in range(cameras):
         where = (camera == c).nonzero().squeeze(1)
-        maps.append(torch.stack([r["key_mass"][:, where.to(r["key_mass"].device)] for r in records]).mean(0))
+        maps.append(torch.stack([r[key][:, where.to(r[key].device)] for r in records]).mean(0))
     return maps
 
 
 # ------------------------------------------------------------------------------ interventions
-def velocity(policy, batch: dict, noise: Tensor, time: Tensor) -> Tensor:
-    """v_t (B x chunk x max_action_dim) of the flow-matching model at fixed noise and time."""
+def action_dims(policy) -> int:
+    """A, the dataset's action dimensions: the first A of max_action_dim outputs, the only ones
+    LeRobot's SmolVLA loss trains (the rest of action_out_proj keeps its init)."""
+    return policy.config.action_feature.shape[0]
+
+
+def velocity(policy, batch: dict, noise: Tensor, time: Tensor, all_dims: bool = False) -> Tensor:
+    """v_t (B x chunk x A) of the flow-matching model at fixed noise (B x chunk x max_action_dim) and
+    time (B); with `all_dims` every output (B x chunk x max_action_dim), padded rows included."""
     seen = []
     handle = policy.model.action_out_proj.register_forward_hook(lambda m, a, out: seen.append(out.detach()))
     try:
@@ -131,11 +163,13 @@ def velocity(policy, batch: dict, noise: Tensor, time: Tensor) -> Tensor:
             policy.forward(dict(batch), noise=noise, time=time)
     finally:
         handle.remove()
-    return seen[-1]
+    return seen[-1] if all_dims else seen[-1][..., : action_dims(policy)]
 
 
 def action_delta(v: Tensor, v_hat: Tensor) -> float:
-    """Delta A = ||v_t - v_hat_t||_2 per sample (over chunk and action dims), averaged over the batch."""
+    """Delta A = ||v_t - v_hat_t||_2 per sample (over chunk and action dims), averaged over the batch.
+
+    v, v_hat: B x chunk x A (from `velocity`, so the action dimensions only)."""
     return (v - v_hat).flatten(1).norm(dim=1).mean().item()
 
 

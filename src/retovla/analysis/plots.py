@@ -27,6 +27,8 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
         values = np.array([layers[layer][key] for layer in layers])
         ax.bar(names, values, bottom=bottom, label=label)
         bottom += values
+    renorm = [layers[layer]["M_img_renorm"] for layer in layers]
+    ax.plot(names, renorm, "_", color="tab:cyan", ms=28, mew=2, label="M_img / (1 - M_reg)")
     if "baseline" in result:
         base = result["baseline"]["masses"]["layers"]
         ax.plot(names, [base[layer]["M_img"] for layer in layers], "k_", ms=28, mew=2, label="image keys, baseline")
@@ -41,20 +43,7 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
     plt.close(fig)
 
     if "gate_sweep_action_delta" in result:
-        sweep = {float(k): v for k, v in result["gate_sweep_action_delta"].items()}
-        fig, ax = plt.subplots(figsize=(5.5, 3.4))
-        ax.plot(sorted(sweep), [sweep[g] for g in sorted(sweep)], "o-", label="gate sweep")
-        ax.axvline(result["gate"], color="gray", ls="--", label=f"learned sigmoid(g) = {result['gate']:.3f}")
-        ax.axhline(result["noise_action_delta"], color="tab:red", ls=":", label="R_scene -> noise")
-        ax.set_xlabel("sigmoid(g) forced to")
-        ax.set_ylabel("action delta ||v - v_hat||")
-        ax.set_title(f"Gate sweep (||v|| = {result['velocity_norm']:.1f})")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        written.append(folder / "gate_sweep.png")
-        fig.savefig(written[-1], dpi=120)
-        plt.close(fig)
+        written.append(_plot_gate(result, folder, plt))
 
     outcome = result.get("rollouts", {}).get("by_outcome", {})
     if outcome:
@@ -80,6 +69,29 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
     if "noise_rollouts" in result:
         written.append(_plot_noise(result["noise_rollouts"], folder, plt))
     return written
+
+
+def _plot_gate(result: dict, folder: Path, plt) -> Path:
+    """gate_sweep.png: Delta A over the action dimensions against the forced sigmoid(g) (Fig. 4c), at
+    t = result["time"] and averaged over the flow-time grid, with R_scene -> noise for each."""
+    over, t = result["action_delta_mean_over_times"], result["time"]
+    at_t = result["action_delta_by_time"][t]
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for d, style, name in ((at_t, "o-", f"t = {t:g}"), (over, "s--", f"mean over {len(over['times'])} t")):
+        sweep = {float(k): v for k, v in d["gate_sweep"].items()}
+        line = ax.plot(sorted(sweep), [sweep[g] for g in sorted(sweep)], style, label=f"gate sweep, {name}")[0]
+        ax.axhline(d["noise"], color=line.get_color(), ls=":", label=f"R_scene -> noise, {name}")
+    ax.axvline(result["gate"], color="gray", ls="--", label=f"learned sigmoid(g) = {result['gate']:.3f}")
+    ax.set_xlabel("sigmoid(g) forced to")
+    ax.set_ylabel(f"ΔA = ||v - v_hat|| ({result['action_dims']} action dims)")
+    ax.set_title(f"Gate sweep (||v_t|| at t = {t:g}: {at_t['velocity_norm']:.2f})", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "gate_sweep.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def _overlay(ax, image, values, side, cmap, vmin=None, vmax=None):
@@ -147,22 +159,37 @@ def _plot_maps(result: dict, images: dict, folder: Path, plt, np) -> list[Path]:
 
 
 def _plot_delta(result: dict, folder: Path, plt) -> Path:
-    """delta_m_img.png: Delta M_img = M_img(baseline) - M_img(RetoVLA) per episode (Fig. 7f)."""
+    """delta_m_img.png: per episode, Delta M_img = M_img(baseline) - M_img(RetoVLA) (Fig. 7f, the paper's
+    definition) and the renormalised Delta M_img (M_img / (1 - M_reg)) overlaid."""
     comparison = result["comparison"]
-    series = [("dataset frames, same observations", [e["delta_M_img"] for e in comparison["per_episode"]])]
+    series = [
+        (
+            "dataset frames, same observations",
+            [e["delta_M_img"] for e in comparison["per_episode"]],
+            [e["delta_M_img"] for e in comparison["renorm"]["per_episode"]],
+        )
+    ]
     paired = result.get("rollouts", {}).get("paired_delta_M_img")
     if paired:
-        series.append(("held-out rollouts, paired by seed", [e["delta_M_img"] for e in paired]))
+        series.append(
+            (
+                "held-out rollouts, paired by seed",
+                [e["delta_M_img"] for e in paired],
+                [e["delta_M_img_renorm"] for e in paired],
+            )
+        )
     fig, axes = plt.subplots(1, len(series), figsize=(5.0 * len(series), 3.4), squeeze=False)
-    for ax, (name, values) in zip(axes[0], series, strict=True):
-        ax.hist(values, bins=min(20, max(5, len(values) // 2)), color="tab:purple", alpha=0.8)
+    for ax, (name, raw, renorm) in zip(axes[0], series, strict=True):
+        bins = min(20, max(5, len(raw) // 2))
+        for values, color, label in ((raw, "tab:purple", "raw (paper)"), (renorm, "tab:cyan", "renormalised")):
+            mean = sum(values) / len(values)
+            ax.hist(values, bins=bins, color=color, alpha=0.55, label=f"{label}, mean {mean:+.4f}")
+            ax.axvline(mean, color=color, ls="--")
         ax.axvline(0, color="k", lw=1)
-        mean = sum(values) / len(values)
-        ax.axvline(mean, color="tab:red", ls="--", label=f"mean {mean:+.4f}")
         ax.set_xlabel("ΔM_img = M_img(baseline) - M_img(RetoVLA)")
         ax.set_ylabel("episodes")
-        ax.set_title(f"{name} ({len(values)} episodes)", fontsize=9)
-        ax.legend(fontsize=8)
+        ax.set_title(f"{name} ({len(raw)} episodes)", fontsize=9)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     path = folder / "delta_m_img.png"
     fig.savefig(path, dpi=120)

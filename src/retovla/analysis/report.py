@@ -9,6 +9,145 @@ def _f(x: float) -> str:
     return f"{x:.4f}"
 
 
+def _gate_section(result: dict) -> list[str]:
+    """Gate sweep, noise replacement and closed gate (Fig. 4c-d): Delta A at t = 0.5 and over t."""
+    at_t, over = result["action_delta_by_time"][result["time"]], result["action_delta_mean_over_times"]
+    everything, closed, a = at_t["all_dims"], result["closed_gate"], result["action_dims"]
+    times = ", ".join(f"{t:g}" for t in over["times"])
+    rows = [
+        (f"ΔA, t = {result['time']:g}", at_t),
+        (f"ΔA, mean over t ∈ {{{times}}}", over),
+        (f"ΔA, t = {result['time']:g}, all max_action_dim outputs (the measure before issue 16)", everything),
+    ]
+    sweep = at_t["gate_sweep"]
+    lines = [
+        "## Gate sweep and noise replacement (Fig. 4c-d)",
+        "",
+        f"Learned sigmoid(g) = {result['gate']:.5f}. Action delta ΔA = ||v_t - v̂_t||_2 per frame over the chunk and "
+        f"the {a} action dimensions the loss trains (LeRobot's SmolVLA loss keeps the first {a} of max_action_dim "
+        "outputs; the other rows of action_out_proj keep their random init), mean over frames, at fixed noise and "
+        "flow time t. The t grid is ours (the paper states no t); gate_sweep.png draws t = "
+        f"{result['time']:g} and the mean over t.",
+        "",
+        "| | ||v_t|| | " + " | ".join(f"σ(g) = {float(k):g}" for k in sweep) + " | R_scene -> noise | no registers |",
+        "|---|---|" + "---|" * (len(sweep) + 2),
+    ]
+    for name, d in rows:
+        cells = " | ".join(_f(d["gate_sweep"][k]) for k in sweep)
+        lines.append(f"| {name} | {d['velocity_norm']:.3f} | {cells} | {_f(d['noise'])} | {_f(d['no_registers'])} |")
+    lines += [
+        "",
+        "Per flow time (action dimensions):",
+        "",
+        "| t | ||v_t|| | σ(g) = 0 | σ(g) = 1 | R_scene -> noise | no registers |",
+    ]
+    lines.append("|---|---|---|---|---|---|")
+    for t, d in result["action_delta_by_time"].items():
+        g = d["gate_sweep"]
+        lines.append(
+            f"| {float(t):g} | {d['velocity_norm']:.3f} | {_f(g[0.0])} | {_f(g[1.0])} | {_f(d['noise'])} | "
+            f"{_f(d['no_registers'])} |"
+        )
+    lines += [
+        "",
+        f"**A closed gate is not the baseline.** With sigmoid(g) = 0, eq. 2-3 give K_reg = V_reg = 0: the "
+        f"register logits are 0, not -inf, so the registers still take M_reg = {_f(closed['M_reg'])} of the "
+        f"attention (learned gate: {_f(result['masses']['M_reg'])}) and the other weights are renormalised by that "
+        f"much, while adding nothing to the attended values. Its ΔA at t = {result['time']:g} "
+        f"({_f(closed['action_delta'])}) therefore differs from removing the registers ({_f(at_t['no_registers'])}).",
+        "",
+        "![gate sweep](gate_sweep.png)",
+        "",
+    ]
+    return lines
+
+
+def _p(d: dict) -> str:
+    return "n/a" if d["wilcoxon_p"] is None else f"{d['wilcoxon_p']:.3g}"
+
+
+def _delta_line(name: str, d: dict) -> str:
+    layers = ", ".join(f"{layer}: {_f(v)}" for layer, v in d["layers"].items())
+    return (
+        f"{name} = {_f(d['delta_M_img'])} overall; per layer {layers}. Per episode (mean over its frames): positive "
+        f"in {d['episodes_positive']}, negative in {d['episodes_negative']} of {len(d['per_episode'])} episodes, "
+        f"Wilcoxon signed-rank p = {_p(d)}."
+    )
+
+
+def _direction(d: dict, alpha: float = 0.05) -> int:
+    """+1 / -1 when the per-episode Delta is significantly positive / negative (Wilcoxon, alpha), else 0."""
+    if d["wilcoxon_p"] is None or d["wilcoxon_p"] >= alpha or d["delta_M_img"] == 0:
+        return 0
+    return 1 if d["delta_M_img"] > 0 else -1
+
+
+def reading(c: dict) -> str:
+    """Which Delta M_img supports the paper's reading (a positive Delta M_img as RetoVLA 'offloading
+    broad background understanding to Register Tokens', appendix), said plainly from the numbers."""
+    raw, renorm = _direction(c), _direction(c["renorm"])
+    said = {1: "significantly positive", -1: "significantly negative", 0: "not significantly different from 0"}
+    text = (
+        f"**Which supports the paper's reading.** The raw ΔM_img is {said[raw]} and the renormalised one is "
+        f"{said[renorm]} (per-episode Wilcoxon, α = 0.05). The raw ΔM_img cannot tell the reading from the "
+        "softmax: K register keys joining the softmax scale every other weight by (1 - M_reg), so a raw ΔM_img "
+        "of M_img(baseline) x M_reg comes with no change in how the expert weighs image against language and state "
+        "keys. "
+    )
+    if renorm == 1:
+        return text + (
+            "The renormalised ΔM_img is positive beyond that: among the non-register keys RetoVLA gives the image "
+            "patches less weight than the baseline does, which is what the paper's reading needs."
+        )
+    if renorm == -1:
+        return text + (
+            "The renormalised ΔM_img is negative: among the non-register keys RetoVLA gives the image patches more "
+            "weight than the baseline, so the raw ΔM_img is the softmax's share and no evidence that the registers "
+            "take over the image tokens' job; these checkpoints contradict the paper's reading."
+        )
+    return text + (
+        "The renormalised ΔM_img shows no change beyond it, so on these checkpoints the raw ΔM_img is the softmax's "
+        "share and does not support the paper's reading."
+    )
+
+
+def _comparison_section(result: dict) -> list[str]:
+    """Against the baseline (Fig. 7f): raw and renormalised Delta M_img, the softmax-only expectation, rollouts."""
+    c = result["comparison"]
+    reto_layers, base_layers = result["masses"]["layers"], result["baseline"]["masses"]["layers"]
+    expected = ", ".join(
+        f"layer {layer}: M_img(baseline) x (1 - M_reg) = {_f(base_layers[layer]['M_img'])} x "
+        f"{_f(1 - reto_layers[layer]['M_reg'])} = {_f(v)} vs measured {_f(reto_layers[layer]['M_img'])}"
+        for layer, v in c["softmax_only_M_img"].items()
+        if reto_layers[layer]["M_reg"] > 0
+    )
+    lines = [
+        "## Against the baseline (Fig. 7)",
+        "",
+        f"Baseline `{result['baseline']['checkpoint']}` on the same frames (K = 0, so its two image masses agree).",
+        "",
+        "- " + _delta_line("The paper's ΔM_img = M_img(baseline) - M_img(RetoVLA)", c),
+        "- " + _delta_line("Renormalised ΔM_img = M_img(baseline) - [M_img / (1 - M_reg)](RetoVLA)", c["renorm"]),
+        "- RetoVLA's M_img if the registers only joined the softmax and the other logits were the baseline's: "
+        + (expected or "no layer with registers")
+        + ".",
+        "",
+        reading(c),
+        "",
+    ]
+    paired = result.get("rollouts", {}).get("paired_delta_M_img")
+    if paired:
+        mean = sum(e["delta_M_img"] for e in paired) / len(paired)
+        mean_renorm = sum(e["delta_M_img_renorm"] for e in paired) / len(paired)
+        lines += [
+            f"Held-out rollouts paired by seed (same start, different trajectories): mean ΔM_img {_f(mean)}, "
+            f"positive in {sum(e['delta_M_img'] > 0 for e in paired)} of {len(paired)}; renormalised "
+            f"{_f(mean_renorm)}, positive in {sum(e['delta_M_img_renorm'] > 0 for e in paired)} of {len(paired)}.",
+            "",
+        ]
+    return [*lines, "![delta image mass](delta_m_img.png)", ""]
+
+
 def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path:
     """Write folder/report.md from an `analyze_checkpoint` result and its plot paths."""
     names = {p.name for p in plots}
@@ -16,57 +155,43 @@ def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path
     lines = [
         f"# Register analysis of `{result['checkpoint']}` (K={result['registers']})",
         "",
-        f"{result['frames']} dataset frames spread over the dataset; one forward per frame at flow time "
-        f"t = {result['time']} and fixed seeded noise. Attention masses follow the paper's appendix: the action "
-        "expert's cross-attention weights summed over the key group, averaged over queries, heads and layers.",
+        f"{result['frames']} dataset frames spread over the dataset, fixed seeded noise. Attention masses and maps "
+        f"at flow time t = {result['time']}, one forward per frame; they follow the paper's appendix: the action "
+        "expert's cross-attention weights summed over the key group, averaged over queries, heads and layers. "
+        "M_img / (1 - M_reg) is ours (issue 16): the image mass renormalised over the non-register keys, per "
+        "query and head before that averaging, so the share the K register keys take through the softmax alone "
+        "is removed.",
         "",
         "## Attention mass (Fig. 4a-b)",
         "",
-        "| layer | M_reg | M_img | M_rest (language, state) |" + (" M_img baseline |" if "baseline" in result else ""),
-        "|---|---|---|---|" + ("---|" if "baseline" in result else ""),
+        "| layer | M_reg | M_img | M_img / (1 - M_reg) | M_rest (language, state) |"
+        + (" M_img baseline |" if "baseline" in result else ""),
+        "|---|---|---|---|---|" + ("---|" if "baseline" in result else ""),
     ]
     base_layers = result.get("baseline", {}).get("masses", {}).get("layers", {})
     for layer, v in [*m["layers"].items(), ("all", m)]:
         base = base_layers.get(layer) if layer != "all" else result.get("baseline", {}).get("masses")
         extra = f" {_f(base['M_img'])} |" if base else ""
-        lines.append(f"| {layer} | {_f(v['M_reg'])} | {_f(v['M_img'])} | {_f(v['M_rest'])} |{extra}")
+        cells = " | ".join(_f(v[k]) for k in ("M_reg", "M_img", "M_img_renorm", "M_rest"))
+        lines.append(f"| {layer} | {cells} |{extra}")
     if m["M_reg_injected"] and m["M_reg_injected"] != m["M_reg"]:
         lines += ["", f"M_reg over the injected layers only: {_f(m['M_reg_injected'])}."]
     lines += ["", "![attention mass](masses.png)", ""]
     if "outcome.png" in names:
-        lines += ["By outcome of held-out episodes:", "", "| outcome | episodes | M_reg | M_img |", "|---|---|---|---|"]
+        lines += [
+            "By outcome of held-out episodes (mean ± std over episodes):",
+            "",
+            "| outcome | episodes | M_reg | M_img | M_img / (1 - M_reg) |",
+            "|---|---|---|---|---|",
+        ]
         for name, o in result["rollouts"]["by_outcome"].items():
-            lines.append(
-                f"| {name} | {o['episodes']} | {_f(o['M_reg_mean'])} ± {_f(o['M_reg_std'])} | "
-                f"{_f(o['M_img_mean'])} ± {_f(o['M_img_std'])} |"
+            cells = " | ".join(
+                f"{_f(o[f'{k}_mean'])} ± {_f(o[f'{k}_std'])}" for k in ("M_reg", "M_img", "M_img_renorm")
             )
+            lines.append(f"| {name} | {o['episodes']} | {cells} |")
         lines += ["", "![mass by outcome](outcome.png)", ""]
     if "gate_sweep_action_delta" in result:
-        sweep = result["gate_sweep_action_delta"]
-        closed = result["closed_gate"]
-        lines += [
-            "## Gate sweep and noise replacement (Fig. 4c-d)",
-            "",
-            f"Learned sigmoid(g) = {result['gate']:.5f}. Action delta ΔA = ||v_t - v̂_t||_2 per frame (mean over "
-            f"frames; ||v_t|| = {result['velocity_norm']:.3f} for scale):",
-            "",
-            "| sigmoid(g) forced to | " + " | ".join(f"{float(k):g}" for k in sweep) + " |",
-            "|---|" + "---|" * len(sweep),
-            "| ΔA | " + " | ".join(_f(v) for v in sweep.values()) + " |",
-            "",
-            f"R_scene replaced by Gaussian noise of matched mean and std: ΔA = {_f(result['noise_action_delta'])}. "
-            f"Registers removed from the attention: ΔA = {_f(result['no_registers_action_delta'])}.",
-            "",
-            f"**A closed gate is not the baseline.** With sigmoid(g) = 0, eq. 2-3 give K_reg = V_reg = 0: the "
-            f"register logits are 0, not -inf, so the registers still take M_reg = {_f(closed['M_reg'])} of the "
-            f"attention (learned gate: {_f(m['M_reg'])}) and the other weights are renormalised by that much, while "
-            "adding nothing to the attended values. Its ΔA "
-            f"({_f(closed['action_delta'])}) therefore differs from removing the registers "
-            f"({_f(result['no_registers_action_delta'])}).",
-            "",
-            "![gate sweep](gate_sweep.png)",
-            "",
-        ]
+        lines += _gate_section(result)
     if "noise_rollouts" in result:
         n = result["noise_rollouts"]
         mc = n["mcnemar"]
@@ -89,38 +214,26 @@ def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path
             "",
         ]
     if "comparison" in result:
-        c = result["comparison"]
-        p = "n/a" if c["wilcoxon_p"] is None else f"{c['wilcoxon_p']:.3g}"
-        lines += [
-            "## Against the baseline (Fig. 7)",
-            "",
-            f"Baseline `{result['baseline']['checkpoint']}` on the same frames. ΔM_img = M_img(baseline) - "
-            f"M_img(RetoVLA) = {_f(c['delta_M_img'])} overall; per layer "
-            + ", ".join(f"{layer}: {_f(v)}" for layer, v in c["layers"].items())
-            + f". Per episode (mean over its frames): positive in {c['episodes_positive']} of "
-            f"{len(c['per_episode'])} episodes, Wilcoxon signed-rank p = {p}.",
-            "",
-        ]
-        paired = result.get("rollouts", {}).get("paired_delta_M_img")
-        if paired:
-            mean = sum(e["delta_M_img"] for e in paired) / len(paired)
-            positive = sum(e["delta_M_img"] > 0 for e in paired)
-            lines += [
-                f"Held-out rollouts paired by seed (same start, different trajectories): mean ΔM_img {_f(mean)}, "
-                f"positive in {positive} of {len(paired)}.",
-                "",
-            ]
-        lines += ["![delta image mass](delta_m_img.png)", ""]
+        lines += _comparison_section(result)
     if "maps.png" in names:
         lines += ["## Spatial attention maps (Fig. 7a-e)", ""]
-        for key, d in result.get("comparison", {}).get("maps", {}).items():
+        comparison = result.get("comparison", {})
+        for key, d in comparison.get("maps", {}).items():
             top = ", ".join(f"({t['row']},{t['col']}) {t['increase']:+.4f}" for t in d["top_patches"]) or "none"
             lower = sum(v < 0 for v in d["difference"])
-            lines.append(
+            line = (
                 f"- {key}: {lower} of {len(d['difference'])} patches get less attention in RetoVLA; patches that "
                 f"gained most (row, col): {top}"
             )
-        lines += ["", "![attention maps](maps.png)", ""]
+            renorm = comparison.get("maps_renorm", {}).get(key)
+            if renorm:
+                lower = sum(v < 0 for v in renorm["difference"])
+                top = (
+                    ", ".join(f"({t['row']},{t['col']}) {t['increase']:+.4f}" for t in renorm["top_patches"]) or "none"
+                )
+                line += f". Renormalised over the non-register keys: {lower} less; gained most: {top}"
+            lines.append(line)
+        lines += ["", "![attention maps](maps.png) (raw attention, the paper's definition)", ""]
     path = folder / "report.md"
     path.write_text("\n".join(lines))
     return path

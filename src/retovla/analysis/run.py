@@ -21,7 +21,9 @@ import torch
 from torch import Tensor
 
 from .attention import (
+    MASSES,
     action_delta,
+    action_dims,
     attention_masses,
     capture_cross_attention,
     gate_override,
@@ -34,7 +36,9 @@ from .attention import (
 from .maps import difference_maps, mean_maps, model_view
 
 GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
-FLOW_TIME = 0.5
+FLOW_TIME = 0.5  # t of the masses, the maps and the t = 0.5 Delta A (a choice of ours; the paper gives no t)
+# Delta A is also averaged over this grid of flow times (ours; t = 1 is pure noise in LeRobot's a_t):
+FLOW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
 def dataset_frames(dataset_root: str | Path, frames: int, repo_id: str = "local/retovla_metaworld") -> dict:
@@ -58,22 +62,63 @@ def _chunks(batch: dict, size: int) -> Iterator[dict]:
         yield {k: v[start : start + size] if isinstance(v, Tensor | list) else v for k, v in batch.items()}
 
 
-def _velocity(policy, batch: dict, noise: Tensor, time: Tensor, size: int) -> Tensor:
+def _velocity(policy, batch: dict, noise: Tensor, time: Tensor, size: int, all_dims: bool = False) -> Tensor:
+    """v_t of the whole batch (B x chunk x A, or x max_action_dim with `all_dims`), `size` frames at a time."""
     parts = [
-        velocity(policy, part, noise[i : i + size], time[i : i + size])
+        velocity(policy, part, noise[i : i + size], time[i : i + size], all_dims)
         for i, part in zip(range(0, noise.shape[0], size), _chunks(batch, size), strict=True)
     ]
     return torch.cat(parts)
 
 
-def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16) -> dict:
-    """Masses, maps, gate sweep and noise replacement for one preprocessed observation batch."""
-    b = batch["observation.state"].shape[0]
-    g = torch.Generator().manual_seed(seed)
-    noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)
+def _deltas(reference: Tensor, changed: dict[str, Tensor], sweep: dict[float, Tensor]) -> dict:
+    return {
+        "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),
+        "gate_sweep": {g: action_delta(reference, v) for g, v in sweep.items()},
+        **{name: action_delta(reference, v) for name, v in changed.items()},
+    }
+
+
+def action_deltas(policy, batch: dict, noise: Tensor, t: float, size: int, seed: int = 0) -> dict:
+    """Delta A (eq. Delta A) at flow time t of every intervention against the unchanged v_t, over the A
+    action dimensions: {"velocity_norm": mean ||v_t||, "gate_sweep": {sigmoid(g): Delta A}, "noise":
+    R_scene -> noise, "no_registers": registers removed, "all_dims": the same over all max_action_dim
+    outputs (the measure before issue 16; the padded rows are untrained)}."""
+    time = torch.full((noise.shape[0],), t)
+
+    def run() -> Tensor:  # B x chunk x max_action_dim
+        return _velocity(policy, batch, noise, time, size, all_dims=True)
+
+    reference = run()
+    sweep = {}
+    for value in GATE_VALUES:
+        with gate_override(policy, value):
+            sweep[value] = run()
+    with register_noise(policy, scale=1.0, seed=seed):
+        changed = {"noise": run()}
+    with without_registers(policy):
+        changed["no_registers"] = run()
+    a = action_dims(policy)
+    out = _deltas(
+        reference[..., :a], {k: v[..., :a] for k, v in changed.items()}, {g: v[..., :a] for g, v in sweep.items()}
+    )
+    return out | {"all_dims": _deltas(reference, changed, sweep)}
+
+
+def mean_over_times(by_time: dict[float, dict]) -> dict:
+    """The `action_deltas` dicts of several flow times averaged entry by entry (the same keys)."""
+    n = len(by_time)
+    rows = list(by_time.values())
+    mean = {k: sum(r[k] for r in rows) / n for k in ("velocity_norm", "noise", "no_registers")}
+    mean["gate_sweep"] = {g: sum(r["gate_sweep"][g] for r in rows) / n for g in rows[0]["gate_sweep"]}
+    return mean
+
+
+def _attention_pass(policy, batch: dict, noise: Tensor, batch_size: int) -> tuple[list, dict, dict, Tensor]:
+    """One forward per frame at FLOW_TIME with the attention captured: (records, per-frame masses,
+    per-camera maps raw and renormalised, v_t B x chunk x A)."""
+    b = noise.shape[0]
     time = torch.full((b,), FLOW_TIME)
-    # velocity() runs the training forward, which needs an action target; its value does not enter v_t
-    batch = {**batch, "action": torch.zeros(b, policy.config.chunk_size, policy.config.action_feature.shape[0])}
     cameras = list(policy.config.image_features)
     records, per_frame, maps, reference = [], defaultdict(list), defaultdict(list), []
     for i, part in zip(range(0, b, batch_size), _chunks(batch, batch_size), strict=True):
@@ -82,62 +127,103 @@ def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16) -> dict:
         records += part_records
         for name, values in sample_masses(part_records).items():
             per_frame[name] += values.tolist()
-        for c, m in enumerate(patch_attention(part_records)):
-            maps[cameras[c]].append(m)
-    reference = torch.cat(reference)
+        for renormalised in (False, True):
+            for c, m in enumerate(patch_attention(part_records, renormalised)):
+                maps[(cameras[c], renormalised)].append(m)
+    return records, dict(per_frame), maps, torch.cat(reference)
+
+
+def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tuple[float, ...] = FLOW_TIMES) -> dict:
+    """Masses, maps, gate sweep and noise replacement for one preprocessed observation batch.
+
+    Masses and maps at t = FLOW_TIME; Delta A over the A action dimensions at FLOW_TIME (the
+    *_action_delta keys) and averaged over `times` (action_delta_mean_over_times).
+    """
+    b = batch["observation.state"].shape[0]
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)
+    # velocity() runs the training forward, which needs an action target; its value does not enter v_t
+    batch = {**batch, "action": torch.zeros(b, policy.config.chunk_size, policy.config.action_feature.shape[0])}
+    records, per_frame, maps, reference = _attention_pass(policy, batch, noise, batch_size)
+    cameras = list(policy.config.image_features)
     result = {
         "frames": b,
         "time": FLOW_TIME,
+        "action_dims": action_dims(policy),
         "masses": attention_masses(records),
-        "per_frame": dict(per_frame),
-        "maps": mean_maps({k: torch.cat(v) for k, v in maps.items()}),
+        "per_frame": per_frame,
+        "maps": mean_maps({c: torch.cat(maps[(c, False)]) for c in cameras}),
+        "maps_renorm": mean_maps({c: torch.cat(maps[(c, True)]) for c in cameras}),
         "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),  # the scale of Delta A
     }
     if policy.model.register_injection is None:
         return result
     result["gate"] = policy.register_gate.item()
-    sweep = {}
-    for value in GATE_VALUES:
-        with gate_override(policy, value), capture_cross_attention(policy) as gate_records:
-            sweep[value] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
-        if value == 0.0:
-            closed = attention_masses(gate_records)
-    result["gate_sweep_action_delta"] = sweep
-    with register_noise(policy, scale=1.0, seed=seed):
-        result["noise_action_delta"] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
-    with without_registers(policy):
-        result["no_registers_action_delta"] = action_delta(reference, _velocity(policy, batch, noise, time, batch_size))
+    with gate_override(policy, 0.0), capture_cross_attention(policy) as gate_records:
+        _velocity(policy, batch, noise, torch.full((b,), FLOW_TIME), batch_size)
+    closed = attention_masses(gate_records)
+    by_time = {t: action_deltas(policy, batch, noise, t, batch_size, seed) for t in sorted({*times, FLOW_TIME})}
+    at_t = by_time[FLOW_TIME]
+    result["gate_sweep_action_delta"] = at_t["gate_sweep"]
+    result["noise_action_delta"] = at_t["noise"]
+    result["no_registers_action_delta"] = at_t["no_registers"]
+    result["action_delta_by_time"] = by_time
+    result["action_delta_mean_over_times"] = {"times": list(times)} | mean_over_times({t: by_time[t] for t in times})
     # eq. 2-3 with sigmoid(g) = 0: register logits 0, not -inf, so the registers keep mass (M_reg below)
     # and the other weights shrink; the actions differ from those without registers.
-    result["closed_gate"] = {"M_reg": closed["M_reg"], "M_img": closed["M_img"], "action_delta": sweep[0.0]}
+    result["closed_gate"] = {
+        "M_reg": closed["M_reg"],
+        "M_img": closed["M_img"],
+        "action_delta": at_t["gate_sweep"][0.0],
+    }
     return result
 
 
-def compare_with_baseline(reto: dict, baseline: dict, episode_index: list[int]) -> dict:
-    """Delta M_img = M_img(baseline) - M_img(RetoVLA) on the same frames: overall, per layer, per frame,
-    per episode (mean over its frames; Fig. 7f), with a Wilcoxon signed-rank test over episodes; and
-    the difference maps with their most increased patches (Fig. 7c-e)."""
+def image_mass_delta(reto: dict, baseline: dict, episode_index: list[int], key: str = "M_img") -> dict:
+    """Delta of the image mass `key` (M_img or M_img_renorm), baseline minus RetoVLA, on the same frames:
+    overall, per layer, per frame, per episode (mean over its frames; Fig. 7f) with a Wilcoxon
+    signed-rank test over episodes."""
     from scipy import stats
 
-    per_frame = [bm - rm for bm, rm in zip(baseline["per_frame"]["M_img"], reto["per_frame"]["M_img"], strict=True)]
+    pairs = zip(baseline["per_frame"][key], reto["per_frame"][key], strict=True)
+    per_frame = [bm - rm for bm, rm in pairs]
     by_episode: dict[int, list[float]] = defaultdict(list)
     for episode, delta in zip(episode_index, per_frame, strict=True):
         by_episode[episode].append(delta)
     per_episode = [{"episode": e, "frames": len(d), "delta_M_img": sum(d) / len(d)} for e, d in by_episode.items()]
     deltas = [e["delta_M_img"] for e in per_episode]
     test = stats.wilcoxon(deltas) if len(deltas) >= 2 and any(deltas) else None
+    base_layers = baseline["masses"]["layers"]
     return {
-        "delta_M_img": baseline["masses"]["M_img"] - reto["masses"]["M_img"],
+        "delta_M_img": baseline["masses"][key] - reto["masses"][key],
         "layers": {
-            layer: baseline["masses"]["layers"][layer]["M_img"] - m["M_img"]
+            layer: base_layers[layer][key] - m[key]
             for layer, m in reto["masses"]["layers"].items()
-            if layer in baseline["masses"]["layers"]
+            if layer in base_layers
         },
         "per_frame": per_frame,
         "per_episode": per_episode,
         "episodes_positive": sum(d > 0 for d in deltas),
+        "episodes_negative": sum(d < 0 for d in deltas),
         "wilcoxon_p": None if test is None else float(test.pvalue),
+    }
+
+
+def compare_with_baseline(reto: dict, baseline: dict, episode_index: list[int]) -> dict:
+    """The paper's Delta M_img = M_img(baseline) - M_img(RetoVLA) (top-level keys, `image_mass_delta`),
+    the same for M_img_renorm ("renorm"), the softmax-only expectation of RetoVLA's M_img per layer,
+    M_img(baseline) x (1 - M_reg(RetoVLA)) ("softmax_only_M_img"), and the difference maps with their
+    most increased patches (Fig. 7c-e), raw ("maps") and renormalised ("maps_renorm")."""
+    base_layers = baseline["masses"]["layers"]
+    return image_mass_delta(reto, baseline, episode_index) | {
+        "renorm": image_mass_delta(reto, baseline, episode_index, "M_img_renorm"),
+        "softmax_only_M_img": {
+            layer: base_layers[layer]["M_img"] * (1 - m["M_reg"])
+            for layer, m in reto["masses"]["layers"].items()
+            if layer in base_layers
+        },
         "maps": difference_maps(reto["maps"], baseline["maps"]),
+        "maps_renorm": difference_maps(reto["maps_renorm"], baseline["maps_renorm"]),
     }
 
 
@@ -188,7 +274,7 @@ def analyze_checkpoint(
         base, base_pre, base_post = load_for_analysis(baseline)
         base_result = analyze(base, base_pre(dict(observations)))
         result["baseline"] = {"checkpoint": str(baseline), "registers": base.config.num_register_tokens} | {
-            k: base_result[k] for k in ("masses", "per_frame", "maps", "velocity_norm")
+            k: base_result[k] for k in ("masses", "per_frame", "maps", "maps_renorm", "velocity_norm")
         }
         result["comparison"] = compare_with_baseline(result, base_result, raw["episode_index"])
     if rollouts:
@@ -215,7 +301,8 @@ def analyze_checkpoint(
 
 
 def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, settings) -> dict:
-    """M_reg / M_img per closed-loop episode (held-out seeds), and their mean ± std by outcome (Fig. 4a-b)."""
+    """M_reg / M_img / M_rest / M_img_renorm per closed-loop episode (held-out seeds), and their mean ± std by
+    outcome (Fig. 4a-b)."""
     import numpy as np
 
     from ..evaluation import evaluate
@@ -239,28 +326,37 @@ def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, se
     per_episode = []
     for ep, start, end in zip(results["episodes"], starts, bounds, strict=True):
         masses = attention_masses(records[start:end])
-        per_episode.append({**ep, "M_reg": masses["M_reg"], "M_img": masses["M_img"], "M_rest": masses["M_rest"]})
+        per_episode.append({**ep, **{m: masses[m] for m in MASSES}})
     by_outcome = {}
     for outcome, name in ((True, "success"), (False, "failure")):
         group = [e for e in per_episode if e["success"] is outcome]
         if group:
             by_outcome[name] = {
                 "episodes": len(group),
-                **{f"{m}_mean": float(np.mean([e[m] for e in group])) for m in ("M_reg", "M_img")},
-                **{f"{m}_std": float(np.std([e[m] for e in group])) for m in ("M_reg", "M_img")},
+                **{f"{m}_mean": float(np.mean([e[m] for e in group])) for m in ("M_reg", "M_img", "M_img_renorm")},
+                **{f"{m}_std": float(np.std([e[m] for e in group])) for m in ("M_reg", "M_img", "M_img_renorm")},
             }
     return {"episodes": per_episode, "by_outcome": by_outcome}
 
 
 def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict]) -> list[dict]:
-    """Delta M_img per held-out episode, paired by (task, seed): both policies start from the same
-    scene, though their trajectories (and so their later observations) then differ."""
+    """Delta M_img and Delta M_img_renorm per held-out episode, paired by (task, seed): both policies start
+    from the same scene, though their trajectories (and so their later observations) then differ."""
     base = {(e["task"], e["seed"]): e for e in baseline_episodes}
-    return [
-        {"task": e["task"], "seed": e["seed"], "delta_M_img": base[(e["task"], e["seed"])]["M_img"] - e["M_img"]}
-        for e in reto_episodes
-        if (e["task"], e["seed"]) in base
-    ]
+    paired = []
+    for e in reto_episodes:
+        b = base.get((e["task"], e["seed"]))
+        if b is not None:
+            renorm = b["M_img_renorm"] - e["M_img_renorm"]
+            paired.append(
+                {
+                    "task": e["task"],
+                    "seed": e["seed"],
+                    "delta_M_img": b["M_img"] - e["M_img"],
+                    "delta_M_img_renorm": renorm,
+                }
+            )
+    return paired
 
 
 def noise_success(policy, preprocessor, postprocessor, tasks, episodes: int, settings, clean: dict) -> dict:
