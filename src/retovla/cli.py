@@ -161,19 +161,6 @@ def _check_data(args: argparse.Namespace) -> None:
     print(f"{args.dataset}: no problems found")
 
 
-def _serve(args: argparse.Namespace) -> None:
-    from .serving import serve
-
-    server, servicer = serve(args.host, args.port, max_clients=args.max_clients, workers=args.workers)
-    print(
-        f"policy server on {args.host}:{servicer.port} (LeRobot async-inference protocol); Ctrl-C stops it", flush=True
-    )
-    try:
-        server.wait_for_termination()
-    except KeyboardInterrupt:
-        server.stop(grace=2)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -321,21 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="the dataset folder (holding meta/ and data/)")
     p.set_defaults(func=_check_data)
 
-    p = sub.add_parser(
-        "serve",
-        help="serve checkpoints to robot clients over LeRobot's async-inference gRPC protocol",
-        description="LeRobot's PolicyServer protocol (lerobot.async_inference), for plugin policies such as "
-        "retovla and for several robot clients at once: each client gets its own observation queue and replies; "
-        "checkpoints "
-        "are loaded once and shared; inference is serialised. LeRobot's RobotClient connects unchanged "
-        "(--server_address=HOST:PORT --policy_type=retovla --pretrained_name_or_path=CKPT). The protocol pickles "
-        "its payloads: serve on trusted networks only.",
-    )
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="port (default: 8080; 0 picks a free one)")
-    p.add_argument("--max-clients", type=int, default=16, help="clients served at once (default: 16)")
-    p.add_argument("--workers", type=int, default=32, help="gRPC worker threads (default: 32)")
-    p.set_defaults(func=_serve)
+    from .serving_cli import add_serving_parsers  # serve, robot-client
+
+    add_serving_parsers(sub)
 
     from .cli_libero import add_libero_parser
 

@@ -4,8 +4,8 @@ LeRobot 0.6.1's `PolicyServer` (gRPC, `lerobot.transport` protocol) refuses any 
 its `SUPPORTED_POLICIES` list (so `retovla`), and it serves one client: one observation queue, one
 policy, and `Ready` resets the server, so with two robots connected one can receive the actions
 computed from the other's observation. `RetoVLAPolicyServer` subclasses it and overrides only the
-RPC handlers: the same messages and the same pickled `RemotePolicyConfig` / `TimedObservation` /
-`TimedAction` payloads (LeRobot's `RobotClient` works against it unchanged), with
+RPC handlers: the same gRPC service and messages, carrying `RemotePolicyConfig` / `TimedObservation` /
+`TimedAction` payloads (`retovla robot-client` is LeRobot's `RobotClient` with the safe wire format), with
 
 - any policy type LeRobot's factory knows, plugins included (registered at start);
 - per-client state keyed by the gRPC peer (the client's connection: robot processes have their own;
@@ -16,18 +16,23 @@ RPC handlers: the same messages and the same pickled `RemotePolicyConfig` / `Tim
   `_predict_action_chunk` (pre-processor, `predict_action_chunk`, post-processor, timestamps);
 - at most `max_clients` clients (a further `Ready` is refused with RESOURCE_EXHAUSTED); a client
   that cancels or disconnects mid-request is forgotten at once (no inference is spent on it if it had
-  not started) and costs its own reply only; clients idle for `idle_timeout_s` make room for new ones.
+  not started) and costs its own reply only; clients idle for `idle_timeout_s` make room for new ones;
+- payloads in the safe wire format (`retovla.serving_wire`: JSON + safetensors, checked against the
+  features the client declared and the loaded policy; every refusal is an INVALID_ARGUMENT naming the
+  field, to that client only); LeRobot's pickled payloads only with `insecure_pickle` on loopback;
+- a shared-secret token and TLS (`retovla.serving_auth`); a non-loopback bind needs the token.
 """
 
 from __future__ import annotations
 
 import contextlib
-import pickle  # nosec: LeRobot's protocol pickles its payloads; serve on trusted networks only
 import threading
 import time
+from collections.abc import Callable, Iterator
 from concurrent import futures
 from dataclasses import dataclass, field
 from queue import Empty, Queue
+from typing import Any
 
 import grpc
 from lerobot.async_inference.configs import PolicyServerConfig
@@ -36,6 +41,12 @@ from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import receive_bytes_in_chunks
 
+from .serving_auth import TokenInterceptor, exposure_warnings, server_credentials
+from .serving_wire import DEFAULT_MAX_MESSAGE_BYTES, LegacyPickleCodec, ObservationSchema, SafeCodec, WireError
+
+#: gRPC's own cap on one message, above the payload limit (protobuf framing); streams are capped in total.
+GRPC_FRAMING_BYTES = 64 * 1024
+
 
 @dataclass
 class ClientState:
@@ -43,6 +54,7 @@ class ClientState:
 
     queue: Queue = field(default_factory=lambda: Queue(maxsize=1))
     spec: RemotePolicyConfig | None = None
+    schema: ObservationSchema | None = None
     loaded: tuple | None = None  # (policy, preprocessor, postprocessor)
     predicted: set = field(default_factory=set)
     last_processed: TimedObservation | None = None
@@ -52,13 +64,20 @@ class ClientState:
 class RetoVLAPolicyServer(PolicyServer):
     """LeRobot's `PolicyServer` with per-client state and plugin policies (see the module docstring)."""
 
-    def __init__(self, config: PolicyServerConfig, max_clients: int = 16, idle_timeout_s: float = 30.0):
+    def __init__(
+        self,
+        config: PolicyServerConfig,
+        max_clients: int = 16,
+        idle_timeout_s: float = 30.0,
+        codec: SafeCodec | None = None,
+    ):
         super().__init__(config)
         self.idle_timeout_s = idle_timeout_s
         from lerobot.utils.import_utils import register_third_party_plugins
 
         register_third_party_plugins()
         self.max_clients = max_clients
+        self.codec = codec or SafeCodec()
         self.clients: dict[str, ClientState] = {}
         self.loaded: dict[tuple, tuple] = {}
         self._clients_lock = threading.Lock()
@@ -72,7 +91,23 @@ class RetoVLAPolicyServer(PolicyServer):
         state.last_seen = time.monotonic()
         return state
 
+    def _decoded(self, context, decode: Callable, *args) -> Any:
+        """`decode(*args)`; a `WireError` becomes that client's INVALID_ARGUMENT, naming the field."""
+        try:
+            return decode(*args)
+        except WireError as err:
+            self.logger.warning(f"Client {context.peer()}: refused {err}")
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
+
+    @staticmethod
+    def _expect_empty(request, context, rpc: str) -> None:
+        if request.ByteSize():  # unknown fields count: an Empty that carries bytes is not LeRobot's client
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT, f"{rpc}: takes an empty message; got {request.ByteSize()} bytes"
+            )
+
     def Ready(self, request, context):  # noqa: N802
+        self._expect_empty(request, context, "Ready")
         peer = context.peer()
         with self._clients_lock:
             if peer not in self.clients and len(self.clients) >= self.max_clients:
@@ -87,12 +122,18 @@ class RetoVLAPolicyServer(PolicyServer):
         return services_pb2.Empty()
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
+        state = self._client(context)
+        spec = self._decoded(context, self.codec.policy_setup, request.data)
+        loaded = self._load(spec, context)
+        state.schema = self._decoded(context, self.codec.schema, spec, loaded[0].config)
+        state.spec, state.loaded = spec, loaded
+        self.logger.info(f"Client {context.peer()}: {spec.policy_type} from {spec.pretrained_name_or_path}")
+        return services_pb2.Empty()
+
+    def _load(self, spec: RemotePolicyConfig, context) -> tuple:
+        """(policy, preprocessor, postprocessor) for a spec, loaded once per checkpoint and device."""
         from lerobot.policies import get_policy_class, make_pre_post_processors
 
-        state = self._client(context)
-        spec = pickle.loads(request.data)  # nosec
-        if not isinstance(spec, RemotePolicyConfig):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"expected a RemotePolicyConfig; got {type(spec).__name__}")
         key = (spec.policy_type, str(spec.pretrained_name_or_path), spec.device, tuple(sorted(spec.rename_map.items())))
         with self._load_lock:
             if key not in self.loaded:
@@ -112,27 +153,33 @@ class RetoVLAPolicyServer(PolicyServer):
                     postprocessor_overrides={"device_processor": device},
                 )
                 self.loaded[key] = (policy, pre, post)
-        state.spec, state.loaded = spec, self.loaded[key]
-        self.logger.info(f"Client {context.peer()}: {spec.policy_type} from {spec.pretrained_name_or_path}")
-        return services_pb2.Empty()
+        return self.loaded[key]
 
     def SendObservations(self, request_iterator, context):  # noqa: N802
         state = self._client(context)
-        received = receive_bytes_in_chunks(request_iterator, None, threading.Event(), self.logger)
-        if received is None:  # the client went away mid-stream
+        if state.spec is None:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before observations")
+        obs = self._decoded(context, self._receive, request_iterator, state.schema)
+        if obs is None:  # the client went away mid-stream
             return services_pb2.Empty()
-        try:
-            obs = pickle.loads(received)  # nosec
-        except Exception as err:  # a stream cut short: that request fails, the server goes on
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"incomplete observation ({err})")
-        if not isinstance(obs, TimedObservation):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"expected a TimedObservation; got {type(obs).__name__}")
         if self._accept(state, obs):
             if state.queue.full():
                 with contextlib.suppress(Empty):
                     state.queue.get_nowait()  # only the latest observation is worth an inference
             state.queue.put(obs)
         return services_pb2.Empty()
+
+    def _receive(self, request_iterator, schema: ObservationSchema | None) -> TimedObservation | None:
+        """LeRobot's chunk reassembly, capped at the codec's size limit, then the codec's decoder."""
+        try:
+            received = receive_bytes_in_chunks(
+                _capped(request_iterator, self.codec.max_bytes), None, threading.Event(), self.logger
+            )
+        except WireError:  # over the size limit
+            raise
+        except ValueError as err:  # LeRobot's reassembly refuses an unknown transfer_state
+            raise WireError("Observation.transfer_state", str(err)) from None
+        return None if received is None else self.codec.observation(received, schema)
 
     def _accept(self, state: ClientState, obs: TimedObservation) -> bool:
         """LeRobot's filter, per client: must_go, or new and not too similar to the last one processed."""
@@ -143,6 +190,7 @@ class RetoVLAPolicyServer(PolicyServer):
         return not observations_similar(obs, state.last_processed, lerobot_features=state.spec.lerobot_features)
 
     def GetActions(self, request, context):  # noqa: N802
+        self._expect_empty(request, context, "GetActions")
         state = self._client(context)
         if state.loaded is None:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before asking for actions")
@@ -169,7 +217,17 @@ class RetoVLAPolicyServer(PolicyServer):
             chunk = self._predict_action_chunk(obs)
             state.last_processed = self.last_processed_obs
         replied.set()
-        return services_pb2.Actions(data=pickle.dumps(chunk))  # nosec
+        return services_pb2.Actions(data=self.codec.actions(chunk))
+
+
+def _capped(chunks: Iterator, max_bytes: int) -> Iterator:
+    """The observation stream's chunks, refused once they add up to more than `max_bytes`."""
+    total = 0
+    for chunk in chunks:
+        total += len(chunk.data)
+        if total > max_bytes:
+            raise WireError("Observation.data", f"stream over the limit of {max_bytes} bytes (--max-message-mb)")
+        yield chunk
 
 
 def serve(
@@ -179,14 +237,33 @@ def serve(
     workers: int = 32,
     obs_queue_timeout: float = 2.0,
     idle_timeout_s: float = 30.0,
+    token: str | None = None,
+    tls: tuple[bytes, bytes] | None = None,
+    insecure_pickle: bool = False,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
 ) -> tuple[grpc.Server, RetoVLAPolicyServer]:
-    """Start the server (non-blocking); returns (grpc server, servicer). `server.stop(0)` ends it."""
+    """Start the server (non-blocking); returns (grpc server, servicer). `server.stop(0)` ends it.
+
+    `token`: the shared secret every call must carry; required unless `host` is loopback. `tls`: (PEM
+    certificate, PEM key). `insecure_pickle`: LeRobot's pickled payloads, refused unless `host` is
+    loopback. `max_message_bytes`: the largest payload accepted (also gRPC's per-message cap).
+    """
+    warnings = exposure_warnings(host, token, tls is not None, insecure_pickle)
     # LeRobot's config refuses port 0 ("any free port"); it only describes the server, the bind is below
     config = PolicyServerConfig(host=host, port=port or 8080, obs_queue_timeout=obs_queue_timeout)
-    servicer = RetoVLAPolicyServer(config, max_clients=max_clients, idle_timeout_s=idle_timeout_s)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers))
+    codec = (LegacyPickleCodec if insecure_pickle else SafeCodec)(max_message_bytes)
+    servicer = RetoVLAPolicyServer(config, max_clients=max_clients, idle_timeout_s=idle_timeout_s, codec=codec)
+    for warning in warnings:
+        servicer.logger.warning(warning)
+    limit = max_message_bytes + GRPC_FRAMING_BYTES
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers),
+        interceptors=[TokenInterceptor(token)] if token is not None else None,
+        options=[("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit)],
+    )
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    address = f"{host}:{port}"
+    bound = server.add_secure_port(address, server_credentials(*tls)) if tls else server.add_insecure_port(address)
     if bound == 0:
         raise RuntimeError(f"cannot listen on {host}:{port} (in use?); pick another --port.")
     server.start()

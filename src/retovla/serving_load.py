@@ -1,7 +1,9 @@
 """A bounded load test of a policy server speaking LeRobot's async-inference protocol.
 
 N robot clients, each on its own gRPC channel, do LeRobot's handshake (Ready, SendPolicyInstructions
-with a pickled `RemotePolicyConfig`), then repeat: send a `TimedObservation` (must_go), ask for actions.
+with a `RemotePolicyConfig`), then repeat: send a `TimedObservation` (must_go), ask for actions. Payloads
+go in the safe wire format (`ClientWire`, as `retovla robot-client` sends them) or, against a server
+started with `--insecure-pickle`, pickled as LeRobot's own client does; with a token and TLS if given.
 Client c numbers its observations c * 1_000_000 + k, and LeRobot's server stamps the actions of a chunk
 with the observation's timestep onwards, so a reply that went to the wrong client, or for another
 request, is caught exactly; an Empty reply is a lost one. Optional "droppers" send an observation and
@@ -11,23 +13,47 @@ robot that disconnects mid-request. Bounded: clients, requests per client and a 
 
 from __future__ import annotations
 
-import pickle  # nosec: LeRobot's protocol
+import pickle  # nosec: only for wire="pickle", against a loopback server started with --insecure-pickle
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .serving_wire import DEFAULT_MAX_MESSAGE_BYTES
+
 STRIDE = 1_000_000
 #: Each client its own TCP connection (as separate robot processes have): the server tells clients apart
 #: by their connection (gRPC peer), and channels in one process otherwise share one.
-CHANNEL_OPTIONS = [("grpc.use_local_subchannel_pool", 1)]
+CHANNEL_OPTIONS = [
+    ("grpc.use_local_subchannel_pool", 1),
+    ("grpc.max_receive_message_length", DEFAULT_MAX_MESSAGE_BYTES),
+    ("grpc.max_send_message_length", DEFAULT_MAX_MESSAGE_BYTES),
+]
 
 
-def channel(port: int):
-    import grpc
+@dataclass(frozen=True)
+class Link:
+    """How the test's clients reach the server: port, token, TLS authority, payload format."""
 
-    return grpc.insecure_channel(f"127.0.0.1:{port}", options=CHANNEL_OPTIONS)
+    port: int
+    token: str | None = None
+    tls_ca: bytes | None = None
+    wire: str = "safe"  # or "pickle" (LeRobot's, for a server started with --insecure-pickle)
+
+    def codec(self):
+        """An object with pickle's `dumps`/`loads`, as LeRobot's client calls them."""
+        from .serving_client import ClientWire
+
+        return pickle if self.wire == "pickle" else ClientWire()
+
+
+def channel(port: int, token: str | None = None, tls_ca: bytes | None = None):
+    """A channel of its own to 127.0.0.1:port (with the token on every call, and TLS, when given)."""
+    from .serving_auth import client_channel
+
+    return client_channel(f"127.0.0.1:{port}", token=token, tls_ca=tls_ca, options=CHANNEL_OPTIONS)
 
 
 def lerobot_features(checkpoint: str | Path) -> tuple[dict, dict]:
@@ -51,20 +77,20 @@ def lerobot_features(checkpoint: str | Path) -> tuple[dict, dict]:
     return features, raw
 
 
-def _client(port, spec, raw, cid, requests, deadline, timeout, out, barrier):
+def _client(link, spec, raw, cid, requests, deadline, timeout, out, barrier):
     import grpc
     from lerobot.async_inference.helpers import TimedObservation
     from lerobot.transport import services_pb2, services_pb2_grpc
     from lerobot.transport.utils import send_bytes_in_chunks
 
-    rng = np.random.default_rng(cid)
+    rng, wire = np.random.default_rng(cid), link.codec()
     record = {"client": cid, "latency_ms": [], "lost": 0, "wrong": 0, "errors": []}
     out.append(record)
-    with channel(port) as conn:
+    with channel(link.port, link.token, link.tls_ca) as conn:
         stub = services_pb2_grpc.AsyncInferenceStub(conn)
         try:
             stub.Ready(services_pb2.Empty(), timeout=timeout)
-            stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(spec)), timeout=timeout)
+            stub.SendPolicyInstructions(services_pb2.PolicySetup(data=wire.dumps(spec)), timeout=timeout)
         except grpc.RpcError as err:
             record["errors"].append(f"handshake: {err.code().name}")
             return
@@ -81,9 +107,8 @@ def _client(port, spec, raw, cid, requests, deadline, timeout, out, barrier):
             timed = TimedObservation(timestamp=time.time(), timestep=step, observation=obs, must_go=True)
             start = time.perf_counter()
             try:
-                stub.SendObservations(
-                    send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation), timeout=timeout
-                )
+                chunks = send_bytes_in_chunks(wire.dumps(timed), services_pb2.Observation)
+                stub.SendObservations(chunks, timeout=timeout)
                 reply = stub.GetActions(services_pb2.Empty(), timeout=timeout)
             except grpc.RpcError as err:
                 record["errors"].append(f"request {k}: {err.code().name}")
@@ -92,31 +117,31 @@ def _client(port, spec, raw, cid, requests, deadline, timeout, out, barrier):
             if not reply.data:
                 record["lost"] += 1
                 continue
-            actions = pickle.loads(reply.data)  # nosec
+            actions = wire.loads(reply.data)  # nosec: pickle only with wire="pickle" (our own loopback server)
             steps = [a.get_timestep() for a in actions]
             if steps != list(range(step, step + spec.actions_per_chunk)):
                 record["wrong"] += 1
             record["latency_ms"].append(elapsed)
 
 
-def _dropper(port, spec, raw, cid, drops, timeout, out, barrier):
+def _dropper(link, spec, raw, cid, drops, timeout, out, barrier):
     """Sends an observation, abandons GetActions after 1 ms, closes the channel; `drops` times."""
     import grpc
     from lerobot.async_inference.helpers import TimedObservation
     from lerobot.transport import services_pb2, services_pb2_grpc
     from lerobot.transport.utils import send_bytes_in_chunks
 
-    record = {"client": cid, "dropper": True, "abandoned": 0, "errors": []}
+    record, wire = {"client": cid, "dropper": True, "abandoned": 0, "errors": []}, link.codec()
     out.append(record)
     barrier.wait()
     for k in range(drops):
-        conn = channel(port)
+        conn = channel(link.port, link.token, link.tls_ca)
         stub = services_pb2_grpc.AsyncInferenceStub(conn)
         try:
             stub.Ready(services_pb2.Empty(), timeout=timeout)
-            stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(spec)), timeout=timeout)
+            stub.SendPolicyInstructions(services_pb2.PolicySetup(data=wire.dumps(spec)), timeout=timeout)
             timed = TimedObservation(timestamp=time.time(), timestep=cid * STRIDE + k, observation=raw, must_go=True)
-            stub.SendObservations(send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation), timeout=timeout)
+            stub.SendObservations(send_bytes_in_chunks(wire.dumps(timed), services_pb2.Observation), timeout=timeout)
             stub.GetActions(services_pb2.Empty(), timeout=0.001)
         except grpc.RpcError as err:
             if err.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
@@ -128,7 +153,7 @@ def _dropper(port, spec, raw, cid, drops, timeout, out, barrier):
 
 
 def run_load_test(
-    port: int,
+    port: int | Link,
     checkpoint: str | Path,
     policy_type: str = "retovla",
     clients: int = 8,
@@ -138,10 +163,11 @@ def run_load_test(
     max_seconds: float = 300.0,
     timeout: float = 120.0,
 ) -> dict:
-    """Run the load test against a server on 127.0.0.1:port; returns counts and latency percentiles."""
+    """Run the load test against a server on 127.0.0.1 (a port, or a `Link`); returns counts and percentiles."""
     from lerobot.async_inference.helpers import RemotePolicyConfig
     from lerobot.configs import PreTrainedConfig
 
+    link = port if isinstance(port, Link) else Link(port)
     features, raw = lerobot_features(checkpoint)
     chunk = PreTrainedConfig.from_pretrained(checkpoint).n_action_steps
     spec = RemotePolicyConfig(policy_type, str(checkpoint), features, actions_per_chunk=chunk, device="cpu")
@@ -149,11 +175,11 @@ def run_load_test(
     records: list[dict] = []
     barrier = threading.Barrier(clients + droppers)
     threads = [
-        threading.Thread(target=_client, args=(port, spec, raw, c, requests, deadline, timeout, records, barrier))
+        threading.Thread(target=_client, args=(link, spec, raw, c, requests, deadline, timeout, records, barrier))
         for c in range(clients)
     ]
     threads += [
-        threading.Thread(target=_dropper, args=(port, spec, raw, clients + d, drops, timeout, records, barrier))
+        threading.Thread(target=_dropper, args=(link, spec, raw, clients + d, drops, timeout, records, barrier))
         for d in range(droppers)
     ]
     started = time.perf_counter()
