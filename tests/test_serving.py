@@ -1,6 +1,7 @@
 """Served inference over LeRobot's async-inference gRPC protocol (issue 8, part 4; safe wire: issue 18)."""
 
 import shutil
+import threading
 import time
 
 import grpc
@@ -323,3 +324,124 @@ def test_insecure_pickle_on_loopback_still_speaks_lerobots_own_protocol(checkpoi
         assert bad["errors"] == ["handshake: INVALID_ARGUMENT"]
     finally:
         grpc_server.stop(0)
+
+
+class _FakeRobot:
+    """What LeRobot's RobotClient uses of a robot: its features, connect/disconnect, observe, act."""
+
+    def __init__(self):
+        self.joints = [f"joint{i}.pos" for i in range(STATE_DIM)]
+        self.observation_features = {j: float for j in self.joints} | {f"cam{i}": (64, 64, 3) for i in range(2)}
+        self.action_features = {f"joint{i}.pos": float for i in range(ACTION_DIM)}
+
+    def connect(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+    def get_observation(self):
+        import numpy as np
+
+        return {j: 0.1 * i for i, j in enumerate(self.joints)} | {
+            f"cam{i}": np.zeros((64, 64, 3), np.uint8) for i in (0, 1)
+        }
+
+    def send_action(self, action):
+        return action
+
+
+def _robot_client(monkeypatch, checkpoint, port, **options):
+    from lerobot.async_inference import robot_client
+    from lerobot.async_inference.configs import RobotClientConfig
+
+    from retovla.serving_client import SafeRobotClient
+
+    monkeypatch.setattr(robot_client, "make_robot_from_config", lambda config: _FakeRobot())
+    config = RobotClientConfig(
+        policy_type="retovla",
+        pretrained_name_or_path=str(checkpoint),
+        robot=None,
+        actions_per_chunk=4,
+        server_address=f"127.0.0.1:{port}",
+    )
+    client = SafeRobotClient(config, **options)
+    client.start_barrier = threading.Barrier(1)  # LeRobot's receiver waits for its control loop otherwise
+    return client
+
+
+@needs_openssl
+def test_robot_client_is_lerobots_with_only_the_wire_replaced(checkpoint, tmp_path, monkeypatch):
+    from lerobot.async_inference.robot_client import RobotClient
+
+    from retovla.serving import serve
+    from retovla.serving_auth import make_self_signed_certificate
+    from retovla.serving_client import WIRE_METHODS, pickling_methods
+
+    cert, key = make_self_signed_certificate(tmp_path)
+    grpc_server, servicer = serve(port=0, token=TOKEN, tls=(cert.read_bytes(), key.read_bytes()), obs_queue_timeout=0.5)
+    client = _robot_client(monkeypatch, checkpoint, servicer.port, token=TOKEN, tls_ca=cert.read_bytes())
+    receiver = threading.Thread(target=client.receive_actions, daemon=True)
+    try:
+        assert pickling_methods(RobotClient) == sorted(WIRE_METHODS)
+        for name in WIRE_METHODS:  # LeRobot's own code objects, with `pickle` meaning the safe wire
+            method = client._wire_methods[name].__func__
+            assert method.__code__ is getattr(RobotClient, name).__code__
+            assert method.__globals__["pickle"] is client.wire
+        assert client.start()
+        receiver.start()
+        client.control_loop_observation(task="pick up the cube")  # LeRobot's: observe, send (must go)
+        deadline = time.monotonic() + 60
+        while not client.actions_available() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        performed = client.control_loop_action()  # LeRobot's: pop an action, send it to the robot
+        assert set(performed) == set(client.robot.action_features)
+        assert all(isinstance(v, float) and v == v for v in performed.values())
+    finally:
+        client.stop()
+        receiver.join(timeout=10)
+        grpc_server.stop(0)
+
+
+def test_robot_client_refuses_a_servers_pickle_and_stops(checkpoint, tmp_path, monkeypatch):
+    from concurrent import futures
+
+    from lerobot.transport import services_pb2, services_pb2_grpc
+
+    marker = tmp_path / "ran"
+
+    class Malicious(services_pb2_grpc.AsyncInferenceServicer):
+        def Ready(self, request, context):  # noqa: N802
+            return services_pb2.Empty()
+
+        def SendPolicyInstructions(self, request, context):  # noqa: N802
+            return services_pb2.Empty()
+
+        def GetActions(self, request, context):  # noqa: N802
+            return services_pb2.Actions(data=_probe(marker))
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(Malicious(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    client = _robot_client(monkeypatch, checkpoint, port)
+    try:
+        assert client.start()
+        client.receive_actions()  # returns: the refused chunk stopped the client
+        assert not client.running and not client.actions_available() and not marker.exists()
+    finally:
+        client.stop()
+        server.stop(0)
+
+
+def test_cli_refuses_unsafe_exposure_with_the_fix(capsys):
+    from retovla.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["serve", "--host", "0.0.0.0", "--port", "0"])
+    assert "secrets.token_hex(32)" in capsys.readouterr().err
+    robot = ["--robot.type=so100_follower", "--robot.port=/dev/null", "--policy_type=retovla"]
+    robot += ["--pretrained_name_or_path=x", "--actions_per_chunk=4", "--server_address=10.0.0.5:8080"]
+    with pytest.raises(SystemExit):
+        main(["robot-client", "--insecure-pickle", "--", *robot])
+    assert "refused off loopback" in capsys.readouterr().err
