@@ -72,7 +72,39 @@ MODEL_OF = {
 TRAINED = ("smolvla", "last", "all")  # models whose training step is timed
 
 
-def fields(shape: str, cameras: int, device: str) -> dict:
+#: VLM weight layouts: "fp32" everything float32 (load_vlm_weights=false); "pretrained" the layout LeRobot's
+#: load_vlm_weights=true gives (VLM and most of the expert bfloat16, the expert's cross-attention k/v
+#: projections and the action/state projections float32), made by LeRobot's own loading from a folder of
+#: random bfloat16 VLM weights; "bf16" the VLM alone cast to bfloat16 (expert float32), the figures before
+#: issue 13 were measured on this one.
+DTYPES = ("fp32", "pretrained", "bf16")
+
+
+def pretrained_vlm(shape: str) -> Path:
+    """A VLM folder with weights for `load_vlm_weights=true`: the tiny preset has them; for the full shape,
+    random weights (seed 0) are written once in bfloat16 beside the preset folder (about 1 GB)."""
+    preset = SHAPES[shape][0]
+    folder = ensure_tiny_vlm(preset)
+    if (folder / "model.safetensors").is_file() or (folder / "model.safetensors.index.json").is_file():
+        return folder
+    target = folder.with_name(f"{preset}-random-weights")
+    if not (target / "config.json").is_file():
+        import shutil
+
+        from transformers import AutoConfig, SmolVLMForConditionalGeneration
+
+        tmp = target.with_name(target.name + f".tmp-{os.getpid()}")
+        shutil.copytree(folder, tmp, dirs_exist_ok=True)
+        torch.manual_seed(0)
+        model = SmolVLMForConditionalGeneration(AutoConfig.from_pretrained(folder)).to(torch.bfloat16)
+        model.save_pretrained(tmp)
+        (tmp / "config.json").unlink()
+        shutil.copy(folder / "config.json", tmp / "config.json")
+        tmp.rename(target)
+    return target
+
+
+def fields(shape: str, cameras: int, device: str, dtype: str = "fp32") -> dict:
     preset, image = SHAPES[shape]
     inputs = {
         f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, image, image)) for i in range(cameras)
@@ -81,7 +113,8 @@ def fields(shape: str, cameras: int, device: str) -> dict:
     return dict(
         input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
-        vlm_model_name=str(ensure_tiny_vlm(preset)),
+        vlm_model_name=str(pretrained_vlm(shape) if dtype == "pretrained" else ensure_tiny_vlm(preset)),
+        load_vlm_weights=dtype == "pretrained",
         resize_imgs_with_padding=(image, image),
         chunk_size=CHUNK,
         n_action_steps=CHUNK,
@@ -96,21 +129,21 @@ def build_models(shape: str, cameras: int, dtype: str, device: str, names=("smol
     torch.manual_seed(0)
     models = {}
     if "smolvla" in names:
-        models["smolvla"] = SmolVLAPolicy(SmolVLAConfig(**fields(shape, cameras, device)))
+        models["smolvla"] = SmolVLAPolicy(SmolVLAConfig(**fields(shape, cameras, device, dtype)))
     settings = {"last": (2, "last"), "all": (2, "all"), "k0": (0, "last")}
     for name in names:
         if name == "smolvla":
             continue
         k, layers = settings[name]
         reto = RetoVLAPolicy(
-            RetoVLAConfig(**fields(shape, cameras, device), num_register_tokens=k, register_layers=layers)
+            RetoVLAConfig(**fields(shape, cameras, device, dtype), num_register_tokens=k, register_layers=layers)
         )
         if "smolvla" in models:
             missing, unexpected = reto.load_state_dict(models["smolvla"].state_dict(), strict=False)
             assert not unexpected and all(m.startswith(("model.spatial_aggregator", "model.register")) for m in missing)
         models[name] = reto
     for model in models.values():
-        if dtype == "bf16":  # as LeRobot loads a pretrained VLM (torch_dtype="bfloat16"); the expert stays fp32
+        if dtype == "bf16":  # the VLM alone in bfloat16, the expert float32 (not what LeRobot's loading gives)
             model.model.vlm_with_expert.vlm.to(torch.bfloat16)
         model.to(device)
     return models
@@ -289,6 +322,7 @@ def bench_config(shape: str, cameras: int, dtype: str, reps: int, device: str) -
     for variant in variants:
         s = samples[variant]
         row = {m: statistics.median(v) for m, v in s.items()}
+        row["new_chunk_ms_per_rep"] = s["new_chunk_ms"]  # the spread, in measurement order
         row["new_chunk_ratio_to_smolvla"] = statistics.median(
             a / b for a, b in zip(s["new_chunk_ms"], base_chunk, strict=True)
         )
@@ -402,7 +436,7 @@ def markdown(result: dict) -> str:
         diffs = "; ".join(f"{k}: {v:.1e}" for k, v in c["max_abs_action_difference"].items())
         flops = c["flops_per_new_chunk"]["retovla K=2 last"]
         seconds = c["variants"]["retovla K=2 last"]["new_chunk_ms"] / 1000
-        peak = result["matmul_gflops"]["bf16" if c["dtype"] == "bf16" else "fp32"]
+        peak = result["matmul_gflops"]["fp32" if c["dtype"] == "fp32" else "bf16"]
         lines.append(
             f"| {c['shape']} | {c['cameras']} | {c['dtype']} | {diffs} | {flops / 1e9:.1f} GFLOP | "
             f"{flops / seconds / 1e9 / peak:.1%} of {peak:.0f} GFLOP/s |"
@@ -462,7 +496,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shapes", default="full,tiny", help="comma-separated: full, tiny (default: both)")
     parser.add_argument("--cameras", default="1,2", help="camera counts of the full shape (default: 1,2)")
-    parser.add_argument("--dtypes", default="bf16,fp32", help="VLM dtypes of the full shape (default: bf16,fp32)")
+    parser.add_argument(
+        "--dtypes",
+        default="pretrained,fp32",
+        help="weight layouts of the full shape: pretrained (what load_vlm_weights=true gives), fp32, bf16 (the VLM "
+        "alone in bfloat16) (default: pretrained,fp32)",
+    )
     parser.add_argument("--reps", type=int, default=5, help="interleaved repetitions after one warm-up (default: 5)")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch threads")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -494,7 +533,10 @@ def main() -> None:
         if shape == "tiny":
             configs.append(("tiny", 1, "fp32"))
             continue
-        configs += [(shape, int(c), d) for d in args.dtypes.split(",") for c in args.cameras.split(",")]
+        dtypes = args.dtypes.split(",")
+        if set(dtypes) - set(DTYPES):
+            parser.error(f"--dtypes: unknown {sorted(set(dtypes) - set(DTYPES))}; choose from {', '.join(DTYPES)}")
+        configs += [(shape, int(c), d) for d in dtypes for c in args.cameras.split(",")]
     if args.static:
         static(configs, args)
         return

@@ -11,6 +11,7 @@ from conftest import IMG, train_policy
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.synthetic import make_toy_dataset
 from retovla.training import lerobot_train_command, run_lerobot_train
+from test_dtypes import BF16_LAYOUT, assert_fast_matches, dtype_layout
 
 
 @pytest.fixture(scope="module")
@@ -20,9 +21,13 @@ def toy_dataset(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("k", [0, 2])
-def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, tmp_path, k):
-    policy = train_policy(tiny_vlm, num_register_tokens=k)
+@pytest.mark.parametrize(
+    ("k", "load_vlm_weights"), [(0, False), (2, False), (2, True)], ids=["k0", "k2", "k2-bf16-vlm-weights"]
+)
+def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, tmp_path, k, load_vlm_weights):
+    """lerobot-train, reload, predict through the saved processors on the default (fast) path; with
+    `load_vlm_weights=true` the checkpoint keeps LeRobot's mixed bfloat16 / float32 layout (issue 13)."""
+    policy = train_policy(tiny_vlm, num_register_tokens=k, load_vlm_weights=load_vlm_weights)
     args = lerobot_train_command(toy_dataset, tmp_path / "out", policy, steps=3, batch_size=4, log_freq=1)
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
     log = (tmp_path / "train.log").read_text()
@@ -37,6 +42,9 @@ def test_lerobot_train_saves_a_checkpoint_that_predicts(toy_dataset, tiny_vlm, t
     obs["task"] = frame["task"]
     action = post(policy.select_action(pre(obs)))
     assert action.shape == (1, 4) and torch.isfinite(action).all()
+    if load_vlm_weights:
+        assert dtype_layout(policy) == BF16_LAYOUT
+        assert_fast_matches(policy, pre(obs))
     if k:
         trained = policy.register_gate.item()
         assert trained != pytest.approx(0.5, abs=1e-7)  # the gate moved during training

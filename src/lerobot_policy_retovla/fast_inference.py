@@ -10,6 +10,12 @@ with PyTorch's `scaled_dot_product_attention` and `rms_norm`, and on CPU in floa
 through MKL's packed GEMM (the weights re-packed only when they change; same products, about 1.3-2x
 faster at the expert's 50-row matmuls). `sdpa_attention` also replaces the prefix pass's eager attention.
 
+Dtypes follow the weights, layer by layer, as in LeRobot: every projection's input is cast to that
+projection's weight dtype, attention runs in the dtype of its values (LeRobot's eager attention returns
+that dtype), and the residual stream takes the dtype of the output projections (LeRobot adds in place).
+This matters for `load_vlm_weights=true`, where LeRobot loads the VLM and most of the expert in
+bfloat16 but rebuilds the expert's cross-attention `k_proj`/`v_proj` in float32.
+
 Numerics: not bit-identical to LeRobot (other kernels, other summation order). The measured
 difference on the full SmolVLA shape in float32 is reported by benchmarks/speed_vs_smolvla.py and
 tested (max |a - a_lerobot| <= 1e-4). `fast_inference=False` gives LeRobot's code path exactly.
@@ -37,16 +43,27 @@ def additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
     return bias.masked_fill_(~mask, torch.finfo(dtype).min)[:, None]
 
 
-def sdpa_attention(mask: Tensor, batch_size: int, head_dim: int, query: Tensor, keys: Tensor, values: Tensor) -> Tensor:
-    """LeRobot's attention interface on `scaled_dot_product_attention` (GQA without expanded copies).
+def attend(query: Tensor, keys: Tensor, values: Tensor, bias: Tensor) -> Tensor:
+    """softmax(q k^T / sqrt(d) + bias) v in the values' dtype, as LeRobot's eager attention returns it.
 
-    query: B x Q x H x d; keys, values: B x L x H_kv x d; mask: B x Q x L bool -> B x Q x (H d).
+    query: B x Q x H x d; keys, values: B x L x H_kv x d (GQA without expanded copies); bias:
+    B x 1 x Q x L in the values' dtype -> B x Q x H x d.
     """
-    q, k, v = query.transpose(1, 2), keys.transpose(1, 2), values.to(query.dtype).transpose(1, 2)
+    dtype = values.dtype
     out = F.scaled_dot_product_attention(
-        q, k.to(q.dtype), v, attn_mask=additive_mask(mask, q.dtype), enable_gqa=q.shape[1] != k.shape[1]
+        query.transpose(1, 2).to(dtype),
+        keys.transpose(1, 2).to(dtype),
+        values.transpose(1, 2),
+        attn_mask=bias,
+        enable_gqa=query.shape[2] != keys.shape[2],
     )
-    return out.transpose(1, 2).reshape(batch_size, query.shape[1], -1)
+    return out.transpose(1, 2)
+
+
+def sdpa_attention(mask: Tensor, batch_size: int, head_dim: int, query: Tensor, keys: Tensor, values: Tensor) -> Tensor:
+    """LeRobot's attention interface on `attend`: mask B x Q x L bool -> B x Q x (H d)."""
+    out = attend(query, keys, values, additive_mask(mask, values.dtype))
+    return out.reshape(batch_size, query.shape[1], -1)
 
 
 def rope_tables(positions: Tensor, head_dim: int, max_wavelength: float = 10_000) -> tuple[Tensor, Tensor]:
@@ -67,18 +84,20 @@ _MKL = torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_linear
 
 
 def linear(module: torch.nn.Linear, x: Tensor, dtype: torch.dtype | None = None) -> Tensor:
-    """module(x), float32 on CPU through MKL's packed GEMM (the same products); with `dtype` bfloat16,
-    in bfloat16 (a numerics-changing option). The packed or cast weight is kept on the module and
-    remade when the weight changes (another tensor, an in-place update, another row count)."""
+    """module(x.to(weight dtype)), as LeRobot casts before each projection; the output has the weight's
+    dtype. Float32 on CPU runs through MKL's packed GEMM (the same products); `dtype` bfloat16 runs a
+    float32 weight in bfloat16 (a numerics-changing option). The packed or cast weight is kept on the
+    module and remade when the weight changes (another tensor, an in-place update, another row count)."""
     weight = module.weight
+    x = x.to(weight.dtype)
     if dtype is not None and dtype != weight.dtype:
         key = (weight.data_ptr(), weight._version, dtype)
         cached = getattr(module, "_retovla_cast", None)
         if cached is None or cached[0] != key:
             bias = None if module.bias is None else module.bias.detach().to(dtype)
             cached = module._retovla_cast = (key, weight.detach().to(dtype), bias)
-        return F.linear(x.to(dtype), cached[1], cached[2]).to(x.dtype)
-    if not _MKL or x.device.type != "cpu" or weight.dtype != torch.float32 or x.dtype != torch.float32:
+        return F.linear(x.to(dtype), cached[1], cached[2]).to(weight.dtype)
+    if not _MKL or x.device.type != "cpu" or weight.dtype != torch.float32:
         return module(x)
     rows = x.numel() // x.shape[-1]
     key = (weight.data_ptr(), weight._version, rows)
@@ -124,7 +143,6 @@ class ChunkPlan:
         chunk = model.config.chunk_size
         batch, prefix_len = prefix_pad_masks.shape
         expert_layers = vlm.get_model_layers([vlm.get_vlm_model().text_model, vlm.lm_expert])[1]
-        dtype = vlm.lm_expert.norm.weight.dtype
         head_dim = vlm.config.text_config.head_dim
         device = prefix_pad_masks.device
 
@@ -144,17 +162,20 @@ class ChunkPlan:
                 continue
             keys = past_key_values.layers[index].keys.transpose(1, 2)  # B x L x H_kv x d (post-RoPE)
             values = past_key_values.layers[index].values.transpose(1, 2)
-            if self._is_cross(vlm, index):
-                attn = layer.self_attn
-                k = attn.k_proj(keys.to(dtype).reshape(batch, prefix_len, -1)).view(batch, prefix_len, -1, head_dim)
-                v = attn.v_proj(values.to(dtype).reshape(batch, prefix_len, -1)).view(batch, prefix_len, -1, head_dim)
+            attn = layer.self_attn
+            if self._is_cross(vlm, index):  # the expert's k/v projections of the VLM's K/V, in their dtype
+                k = attn.k_proj(keys.to(attn.k_proj.weight.dtype).reshape(batch, prefix_len, -1))
+                v = attn.v_proj(values.to(attn.v_proj.weight.dtype).reshape(batch, prefix_len, -1))
+                k, v = k.view(batch, prefix_len, -1, head_dim), v.view(batch, prefix_len, -1, head_dim)
                 mask, registers = prefix_2d, (register_kv or {}).get(index)
                 if registers is not None:
                     k, v, mask = append_registers(k, v, mask, *registers)
                 kind = (index, mask, 0 if registers is None else registers[0].shape[1])  # cross: what a recorder sees
-                plan = (kind, k, v, additive_mask(mask, dtype), cross_rope)
-            else:
-                plan = ("self", keys.to(dtype), values.to(dtype), additive_mask(full_2d, dtype), self_rope)
+                plan = (kind, k, v, additive_mask(mask, v.dtype), cross_rope)
+            else:  # the suffix's own K/V join these each step: cast once to the dtype torch.cat would give
+                keys = keys.to(torch.promote_types(keys.dtype, attn.k_proj.weight.dtype))
+                values = values.to(torch.promote_types(values.dtype, attn.v_proj.weight.dtype))
+                plan = ("self", keys, values, additive_mask(full_2d, values.dtype), self_rope)
             self.layers.append((layer, *plan))
 
     @staticmethod
@@ -172,7 +193,7 @@ class ChunkPlan:
                 continue
             layer, kind, keys, values, bias, (cos, sin) = entry
             attn = layer.self_attn
-            x = rms_norm(layer.input_layernorm, hidden).to(attn.q_proj.weight.dtype)
+            x = rms_norm(layer.input_layernorm, hidden)
             shape = (*x.shape[:2], -1, attn.head_dim)
             q = rotate(linear(attn.q_proj, x, self.dtype).view(shape), cos, sin)
             if kind == "self":  # the suffix attends to the prefix and to itself (causally)
@@ -181,14 +202,9 @@ class ChunkPlan:
             elif recorder is not None:  # the analysis hook, as on LeRobot's path (see modeling_retovla)
                 index, mask, num_registers = kind
                 recorder(index, mask, q, keys, values, num_registers)
-            out = F.scaled_dot_product_attention(
-                q.transpose(1, 2),
-                keys.transpose(1, 2),
-                values.transpose(1, 2),
-                attn_mask=bias,
-                enable_gqa=q.shape[2] != keys.shape[2],
-            )
-            hidden = hidden + linear(attn.o_proj, out.transpose(1, 2).reshape(*x.shape[:2], -1), self.dtype)
-            hidden = hidden + mlp(layer.mlp, rms_norm(layer.post_attention_layernorm, hidden), self.dtype)
+            out = attend(q, keys, values, bias).reshape(*x.shape[:2], -1)
+            # residuals in place, as LeRobot adds them: the stream takes the projections' dtype
+            hidden = linear(attn.o_proj, out, self.dtype).add_(hidden)
+            hidden = mlp(layer.mlp, rms_norm(layer.post_attention_layernorm, hidden), self.dtype).add_(hidden)
         out = rms_norm(model.vlm_with_expert.lm_expert.norm, hidden)
         return model.action_out_proj(out[:, -model.config.chunk_size :].float())
