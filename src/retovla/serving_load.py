@@ -56,8 +56,11 @@ def channel(port: int, token: str | None = None, tls_ca: bytes | None = None):
     return client_channel(f"127.0.0.1:{port}", token=token, tls_ca=tls_ca, options=CHANNEL_OPTIONS)
 
 
-def lerobot_features(checkpoint: str | Path) -> tuple[dict, dict]:
-    """(lerobot_features, a raw robot observation) for a checkpoint's input features, as a robot gives them."""
+def lerobot_features(checkpoint: str | Path, camera_px: int | None = None) -> tuple[dict, dict]:
+    """(lerobot_features, a raw robot observation) for a checkpoint's input features, as a robot gives them.
+
+    `camera_px`: square camera frames of that size instead of the policy's (LeRobot's server resizes them).
+    """
     from lerobot.configs import PreTrainedConfig
 
     config = PreTrainedConfig.from_pretrained(checkpoint)
@@ -71,6 +74,7 @@ def lerobot_features(checkpoint: str | Path) -> tuple[dict, dict]:
         if "empty_camera" in key:
             continue
         c, h, w = feature.shape
+        h, w = (camera_px, camera_px) if camera_px else (h, w)
         features[key] = {"dtype": "image", "shape": (h, w, c), "names": ["height", "width", "channels"]}
         raw[key.removeprefix("observation.images.")] = np.zeros((h, w, c), dtype=np.uint8)
     raw["task"] = "pick up the cube"
@@ -162,13 +166,14 @@ def run_load_test(
     drops: int = 3,
     max_seconds: float = 300.0,
     timeout: float = 120.0,
+    camera_px: int | None = None,
 ) -> dict:
     """Run the load test against a server on 127.0.0.1 (a port, or a `Link`); returns counts and percentiles."""
     from lerobot.async_inference.helpers import RemotePolicyConfig
     from lerobot.configs import PreTrainedConfig
 
     link = port if isinstance(port, Link) else Link(port)
-    features, raw = lerobot_features(checkpoint)
+    features, raw = lerobot_features(checkpoint, camera_px)
     chunk = PreTrainedConfig.from_pretrained(checkpoint).n_action_steps
     spec = RemotePolicyConfig(policy_type, str(checkpoint), features, actions_per_chunk=chunk, device="cpu")
     deadline = time.monotonic() + max_seconds
