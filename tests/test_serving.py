@@ -190,9 +190,8 @@ def test_a_pickle_sent_to_every_rpc_runs_nothing_and_is_refused(guarded, checkpo
         for name, call in calls(conn).items():
             assert "no token" in _refused(call, grpc.StatusCode.UNAUTHENTICATED), name
     with channel(guarded.port, token=TOKEN) as conn:
-        stub = conn.unary_unary(RPC + "Ready")
         assert "takes an empty message" in _refused(calls(conn)["Ready"], grpc.StatusCode.INVALID_ARGUMENT)
-        stub(b"", timeout=10)  # a proper Ready
+        conn.unary_unary(RPC + "Ready")(b"", timeout=10)  # a proper Ready
         details = _refused(calls(conn)["SendPolicyInstructions"], grpc.StatusCode.INVALID_ARGUMENT)
         assert details.startswith("PolicySetup.data: this is a pickle") and "retovla robot-client" in details
         conn.unary_unary(RPC + "SendPolicyInstructions")(

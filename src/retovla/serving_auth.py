@@ -16,7 +16,9 @@ import collections
 import hmac
 import ipaddress
 import subprocess
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import grpc
 
@@ -56,6 +58,7 @@ def read_token(path: str | Path) -> str:
 
 
 def read_pem(path: str | Path, what: str) -> bytes:
+    """The PEM file at `path` (`what` names the option in errors)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} not found")
@@ -65,7 +68,9 @@ def read_pem(path: str | Path, what: str) -> bytes:
     return data
 
 
-def exposure_warnings(host: str, token: str | None, tls: bool, insecure_pickle: bool, side: str = "server") -> list:
+def exposure_warnings(
+    host: str, token: str | None, tls: bool, insecure_pickle: bool, side: str = "server"
+) -> list[str]:
     """Refuse the unsafe combinations (ValueError saying what to do); return warnings for the risky ones.
 
     `host`: the server's bind address (side "server") or the address the client connects to ("client").
@@ -101,7 +106,11 @@ class TokenInterceptor(grpc.ServerInterceptor):
     def __init__(self, token: str):
         self._expected = f"Bearer {token}".encode()
 
-    def intercept_service(self, continuation, handler_call_details):
+    def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
         sent = dict(handler_call_details.invocation_metadata).get(TOKEN_HEADER)
         if sent is not None and hmac.compare_digest(str(sent).encode(), self._expected):
             return continuation(handler_call_details)
@@ -130,6 +139,7 @@ def _refusal(handler: grpc.RpcMethodHandler | None, problem: str) -> grpc.RpcMet
 
 
 def server_credentials(cert: bytes, key: bytes) -> grpc.ServerCredentials:
+    """TLS credentials of the server from its PEM certificate and key."""
     return grpc.ssl_server_credentials([(key, cert)])
 
 
@@ -158,16 +168,20 @@ class TokenCallInterceptor(
         metadata = [*(details.metadata or ()), self._header]
         return _CallDetails(details.method, details.timeout, metadata, details.credentials, details.wait_for_ready)
 
-    def intercept_unary_unary(self, continuation, client_call_details, request):
+    def intercept_unary_unary(self, continuation: Callable, client_call_details: grpc.ClientCallDetails, request: Any):
         return continuation(self._details(client_call_details), request)
 
-    def intercept_unary_stream(self, continuation, client_call_details, request):
+    def intercept_unary_stream(self, continuation: Callable, client_call_details: grpc.ClientCallDetails, request: Any):
         return continuation(self._details(client_call_details), request)
 
-    def intercept_stream_unary(self, continuation, client_call_details, request_iterator):
+    def intercept_stream_unary(
+        self, continuation: Callable, client_call_details: grpc.ClientCallDetails, request_iterator: Iterator
+    ):
         return continuation(self._details(client_call_details), request_iterator)
 
-    def intercept_stream_stream(self, continuation, client_call_details, request_iterator):
+    def intercept_stream_stream(
+        self, continuation: Callable, client_call_details: grpc.ClientCallDetails, request_iterator: Iterator
+    ):
         return continuation(self._details(client_call_details), request_iterator)
 
 
@@ -182,7 +196,9 @@ def client_channel(
     return grpc.intercept_channel(channel, TokenCallInterceptor(token)) if token is not None else channel
 
 
-def make_self_signed_certificate(folder: str | Path, hosts: tuple[str, ...] = ("127.0.0.1", "localhost")) -> tuple:
+def make_self_signed_certificate(
+    folder: str | Path, hosts: tuple[str, ...] = ("127.0.0.1", "localhost")
+) -> tuple[Path, Path]:
     """(cert path, key path) of a self-signed certificate for `hosts`, made with `openssl` (tests, benchmarks).
 
     For a real setup, the README's openssl command with the server's address, or a certificate from your CA.

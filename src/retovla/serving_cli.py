@@ -94,6 +94,7 @@ def _add_common(p: argparse.ArgumentParser, sender: str) -> None:
 
 
 def serve_command(args: argparse.Namespace) -> None:
+    """`retovla serve`: read the token and TLS files, start the server, wait for Ctrl-C."""
     from .serving import serve
 
     token = read_token(args.token_file) if args.token_file else None
@@ -120,6 +121,7 @@ def serve_command(args: argparse.Namespace) -> None:
 
 
 def robot_client_command(args: argparse.Namespace) -> None:
+    """`retovla robot-client`: LeRobot's client options after `--` (draccus), ours before."""
     lerobot_args = args.lerobot_args[1:] if args.lerobot_args[:1] == ["--"] else args.lerobot_args
     if not lerobot_args:
         raise ValueError("give LeRobot's RobotClient options after --, e.g. -- --robot.type=... (see --help)")

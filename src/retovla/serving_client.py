@@ -16,40 +16,17 @@ import types
 from collections.abc import Callable
 from typing import Any
 
-from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
+from lerobot.async_inference.helpers import TimedObservation
 from lerobot.async_inference.robot_client import RobotClient
 from lerobot.transport import services_pb2_grpc
 from lerobot.transport.utils import grpc_channel_options
 
 from .serving_auth import client_channel, exposure_warnings, host_of
-from .serving_wire import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    WireError,
-    decode_actions,
-    encode_observation,
-    encode_policy_setup,
-)
+from .serving_wire import DEFAULT_MAX_MESSAGE_BYTES, ClientWire, WireError
 
 #: The methods of LeRobot's RobotClient that (de)serialise, i.e. name `pickle`; checked at construction.
 WIRE_METHODS = ("start", "send_observation", "receive_actions")
 GRPC_FRAMING_BYTES = 64 * 1024
-
-
-class ClientWire:
-    """Stands in for the `pickle` module inside LeRobot's client methods: the safe format both ways."""
-
-    def __init__(self, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, action_dim: int | None = None):
-        self.max_bytes, self.action_dim = max_bytes, action_dim
-
-    def dumps(self, obj: Any) -> bytes:
-        if isinstance(obj, RemotePolicyConfig):
-            return encode_policy_setup(obj)
-        if isinstance(obj, TimedObservation):
-            return encode_observation(obj)
-        raise TypeError(f"the wire format carries policy setups and observations, not {type(obj).__name__}")
-
-    def loads(self, data: bytes) -> list[TimedAction]:
-        return decode_actions(data, self.max_bytes, self.action_dim)
 
 
 def rebound(function: Callable, **names: Any) -> Callable:

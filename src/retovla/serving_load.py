@@ -44,7 +44,7 @@ class Link:
 
     def codec(self):
         """An object with pickle's `dumps`/`loads`, as LeRobot's client calls them."""
-        from .serving_client import ClientWire
+        from .serving_wire import ClientWire
 
         return pickle if self.wire == "pickle" else ClientWire()
 

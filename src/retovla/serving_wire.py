@@ -483,6 +483,26 @@ def _action(action: torch.Tensor | None, where: str, width: int | None) -> torch
     return action
 
 
+# ---- the robot client's side ---------------------------------------------------------------------------
+
+
+class ClientWire:
+    """Stands in for the `pickle` module inside LeRobot's client methods: the safe format both ways."""
+
+    def __init__(self, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, action_dim: int | None = None):
+        self.max_bytes, self.action_dim = max_bytes, action_dim
+
+    def dumps(self, obj: Any) -> bytes:
+        if isinstance(obj, RemotePolicyConfig):
+            return encode_policy_setup(obj)
+        if isinstance(obj, TimedObservation):
+            return encode_observation(obj)
+        raise TypeError(f"the wire format carries policy setups and observations, not {type(obj).__name__}")
+
+    def loads(self, data: bytes) -> list[TimedAction]:
+        return decode_actions(data, self.max_bytes, self.action_dim)
+
+
 # ---- the server's codecs ------------------------------------------------------------------------------
 
 
