@@ -5,6 +5,10 @@
   diff_c     = map_c(RetoVLA) - map_c(baseline)                   (Fig. 7c-d; blue = less attention)
   top patches: the patches with the largest increase               (Fig. 7e)
 
+The same on alpha renormalised over the non-register keys (ours, issue 16: `patch_attention(records,
+renormalised=True)`) separates a real shift from the (1 - M_reg) scaling that register keys joining
+the softmax give every patch.
+
 Patches are in the vision encoder's row-major order on the image the model sees (resized with
 padding to `resize_imgs_with_padding`), so an N-patch map is a sqrt(N) x sqrt(N) grid over it.
 """

@@ -28,10 +28,18 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
         ax.bar(names, values, bottom=bottom, label=label)
         bottom += values
     renorm = [layers[layer]["M_img_renorm"] for layer in layers]
-    ax.plot(names, renorm, "_", color="tab:cyan", ms=28, mew=2, label="M_img / (1 - M_reg)")
+    ax.plot(names, renorm, "o", color="tab:cyan", mec="k", ms=6, zorder=3, label="M_img / (1 - M_reg)")
     if "baseline" in result:
         base = result["baseline"]["masses"]["layers"]
-        ax.plot(names, [base[layer]["M_img"] for layer in layers], "k_", ms=28, mew=2, label="image keys, baseline")
+        ax.plot(
+            names,
+            [base[layer]["M_img"] for layer in layers],
+            "k_",
+            ms=28,
+            mew=2,
+            zorder=2,
+            label="image keys, baseline",
+        )
     ax.set_xlabel("expert cross-attention layer")
     ax.set_ylabel("attention mass")
     ax.set_ylim(0, 1.05)
@@ -65,7 +73,7 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
     if images:
         written += _plot_maps(result, images, folder, plt, np)
     if "comparison" in result:
-        written.append(_plot_delta(result, folder, plt))
+        written.append(_plot_delta(result, folder, plt, np))
     if "noise_rollouts" in result:
         written.append(_plot_noise(result["noise_rollouts"], folder, plt))
     return written
@@ -158,7 +166,7 @@ def _plot_maps(result: dict, images: dict, folder: Path, plt, np) -> list[Path]:
     return [path]
 
 
-def _plot_delta(result: dict, folder: Path, plt) -> Path:
+def _plot_delta(result: dict, folder: Path, plt, np) -> Path:
     """delta_m_img.png: per episode, Delta M_img = M_img(baseline) - M_img(RetoVLA) (Fig. 7f, the paper's
     definition) and the renormalised Delta M_img (M_img / (1 - M_reg)) overlaid."""
     comparison = result["comparison"]
@@ -180,7 +188,8 @@ def _plot_delta(result: dict, folder: Path, plt) -> Path:
         )
     fig, axes = plt.subplots(1, len(series), figsize=(5.0 * len(series), 3.4), squeeze=False)
     for ax, (name, raw, renorm) in zip(axes[0], series, strict=True):
-        bins = min(20, max(5, len(raw) // 2))
+        low, high = min(raw + renorm), max(raw + renorm)
+        bins = np.linspace(low, high if high > low else low + 1e-3, min(20, max(5, len(raw) // 2)) + 1)
         for values, color, label in ((raw, "tab:purple", "raw (paper)"), (renorm, "tab:cyan", "renormalised")):
             mean = sum(values) / len(values)
             ax.hist(values, bins=bins, color=color, alpha=0.55, label=f"{label}, mean {mean:+.4f}")

@@ -75,9 +75,12 @@ def _delta_line(name: str, d: dict) -> str:
     )
 
 
-def _direction(d: dict, alpha: float = 0.05) -> int:
-    """+1 / -1 when the per-episode Delta is significantly positive / negative (Wilcoxon, alpha), else 0."""
-    if d["wilcoxon_p"] is None or d["wilcoxon_p"] >= alpha or d["delta_M_img"] == 0:
+def _direction(d: dict, alpha: float = 0.05) -> int | None:
+    """+1 / -1 when the per-episode Delta is significantly positive / negative (Wilcoxon, alpha), 0 when
+    not, None when untested (under 2 episodes, or all Deltas 0)."""
+    if d["wilcoxon_p"] is None:
+        return None
+    if d["wilcoxon_p"] >= alpha or d["delta_M_img"] == 0:
         return 0
     return 1 if d["delta_M_img"] > 0 else -1
 
@@ -86,7 +89,12 @@ def reading(c: dict) -> str:
     """Which Delta M_img supports the paper's reading (a positive Delta M_img as RetoVLA 'offloading
     broad background understanding to Register Tokens', appendix), said plainly from the numbers."""
     raw, renorm = _direction(c), _direction(c["renorm"])
-    said = {1: "significantly positive", -1: "significantly negative", 0: "not significantly different from 0"}
+    said = {
+        1: "significantly positive",
+        -1: "significantly negative",
+        0: "not significantly different from 0",
+        None: "untested (under 2 episodes, or all 0)",
+    }
     text = (
         f"**Which supports the paper's reading.** The raw ΔM_img is {said[raw]} and the renormalised one is "
         f"{said[renorm]} (per-episode Wilcoxon, α = 0.05). The raw ΔM_img cannot tell the reading from the "
@@ -105,6 +113,8 @@ def reading(c: dict) -> str:
             "weight than the baseline, so the raw ΔM_img is the softmax's share and no evidence that the registers "
             "take over the image tokens' job; these checkpoints contradict the paper's reading."
         )
+    if renorm is None:
+        return text + "Without a per-episode test of the renormalised ΔM_img these frames cannot say more."
     return text + (
         "The renormalised ΔM_img shows no change beyond it, so on these checkpoints the raw ΔM_img is the softmax's "
         "share and does not support the paper's reading."

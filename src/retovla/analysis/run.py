@@ -39,6 +39,7 @@ GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
 FLOW_TIME = 0.5  # t of the masses, the maps and the t = 0.5 Delta A (a choice of ours; the paper gives no t)
 # Delta A is also averaged over this grid of flow times (ours; t = 1 is pure noise in LeRobot's a_t):
 FLOW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+SIGN_TOL = 1e-6  # |Delta M_img| below this counts as neither positive nor negative (float32 round-off)
 
 
 def dataset_frames(dataset_root: str | Path, frames: int, repo_id: str = "local/retovla_metaworld") -> dict:
@@ -203,8 +204,8 @@ def image_mass_delta(reto: dict, baseline: dict, episode_index: list[int], key: 
         },
         "per_frame": per_frame,
         "per_episode": per_episode,
-        "episodes_positive": sum(d > 0 for d in deltas),
-        "episodes_negative": sum(d < 0 for d in deltas),
+        "episodes_positive": sum(d > SIGN_TOL for d in deltas),
+        "episodes_negative": sum(d < -SIGN_TOL for d in deltas),
         "wilcoxon_p": None if test is None else float(test.pvalue),
     }
 
