@@ -73,3 +73,36 @@ def test_lerobot_train_starts_retovla_from_a_smolvla_checkpoint(toy_dataset, tin
     }
     for key in before:  # lr 1e-12: every SmolVLA weight came through (a fresh init would differ by ~1e-2)
         assert torch.allclose(before[key], after[key], atol=1e-8), key
+
+
+@pytest.mark.parametrize(
+    ("state_dim", "message"), [(7, "the dataset's observation.state is 4 wide, the policy's input feature 7")]
+)
+def test_a_dataset_that_does_not_fit_the_checkpoint_is_refused_before_training(
+    toy_dataset, tiny_vlm, tmp_path, state_dim, message
+):
+    """lerobot-train's make_policy with --policy.pretrained_path and a dataset of another state width: a clear
+    error when the policy is built, not a shape error at the first step (issue 13)."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    from conftest import policy_fields
+    from lerobot_policy_retovla import RetoVLAConfig
+    from lerobot_policy_retovla.validation import BatchError
+
+    fields = policy_fields(tiny_vlm)
+    fields["input_features"] = {"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG))}
+    fields["input_features"]["observation.images.side"] = PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG))
+    fields["input_features"]["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
+    RetoVLAPolicy(RetoVLAConfig(**fields)).save_pretrained(tmp_path / "ckpt")
+    config = RetoVLAConfig.from_pretrained(tmp_path / "ckpt")
+    config.pretrained_path = tmp_path / "ckpt"
+    meta = LeRobotDatasetMetadata("local/retovla_toy", root=toy_dataset)
+    with pytest.raises(BatchError, match=message):
+        make_policy(config, ds_meta=meta)
+    fields["input_features"]["observation.state"] = PolicyFeature(FeatureType.STATE, (4,))
+    RetoVLAPolicy(RetoVLAConfig(**fields)).save_pretrained(tmp_path / "fits")
+    config = RetoVLAConfig.from_pretrained(tmp_path / "fits")
+    config.pretrained_path = tmp_path / "fits"
+    assert isinstance(make_policy(config, ds_meta=meta), RetoVLAPolicy)

@@ -208,3 +208,87 @@ def test_random_malformed_batches_fail_only_with_our_error(policy, mutations, tr
     except BatchError:
         return
     assert torch.isfinite(out).all()
+
+
+# ------------------------------------------------------------------------------ raw observations (issue 13)
+@pytest.fixture(scope="module")
+def processors(tiny_vlm, tmp_path_factory):
+    """The policy's saved preprocessor / postprocessor, loaded back from disk as lerobot-eval loads them."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_retovla import make_retovla_pre_post_processors
+
+    config = RetoVLAConfig(**policy_fields(tiny_vlm, cameras=2))
+    stats = {k: {"mean": torch.zeros(d), "std": torch.ones(d)} for k, d in ((STATE, STATE_DIM), ("action", ACTION_DIM))}
+    folder = tmp_path_factory.mktemp("processors")
+    for pipeline in make_retovla_pre_post_processors(config, stats):
+        pipeline.save_pretrained(folder)
+    return make_pre_post_processors(config, pretrained_path=str(folder))
+
+
+def raw(batch_size: int | None = None, **changes) -> dict:
+    """A raw observation as a robot sends it (unbatched unless `batch_size`), with `changes` applied."""
+    shape = () if batch_size is None else (batch_size,)
+    obs = {camera_key(i): torch.rand(*shape, 3, 64, 64) for i in range(2)}
+    obs[STATE] = torch.zeros(*shape, STATE_DIM)
+    obs["task"] = "pick up the red block" if batch_size is None else ["pick up the red block"] * batch_size
+    for key, value in changes.items():
+        key = {"state": STATE, "cam0": camera_key(0), "cam1": camera_key(1)}.get(key, key)
+        if value is None:
+            del obs[key]
+        else:
+            obs[key] = value(obs[key]) if callable(value) else value
+    return obs
+
+
+RAW_MALFORMATIONS = [
+    ({"cam1": None}, r"missing camera\(s\) \['observation.images.cam1'\]"),
+    ({"cam0": lambda x: x[:1]}, "observation.images.cam0: expected 3 channels"),
+    ({"cam0": lambda x: x.permute(1, 2, 0)}, "channels last"),
+    ({"cam0": lambda x: (x * 255).to(torch.uint8)}, "use image.float"),
+    ({"cam0": lambda x: x * 255}, r"expected values in \[0, 1\]"),
+    ({"cam0": lambda x: x[0]}, "observation.images.cam0: expected B x 3 x H x W"),
+    ({"cam0": lambda x: x.numpy()}, "expected a torch tensor; got numpy ndarray"),
+    ({"cam1": lambda x: x.index_fill(0, torch.tensor([1]), float("nan"))}, "cam1: contains NaN"),
+    ({"state": lambda x: x.index_fill(0, torch.tensor([0]), float("inf"))}, "observation.state: contains inf"),
+    ({"state": lambda x: torch.zeros(40)}, "40 dims exceed max_state_dim = 32"),
+    ({"state": lambda x: torch.zeros(7)}, f"expected {STATE_DIM} dims"),  # the reproduction of issue 13
+    ({"state": None}, "missing observation.state"),
+    ({"state": lambda x: x.long()}, "observation.state: expected float"),
+    ({"state": lambda x: torch.zeros(2, STATE_DIM)}, "batch sizes differ between keys"),
+    ({"task": None}, "missing task"),
+    ({"task": "  "}, r"task: rows \[0\] are empty"),
+    ({"task": 3}, "task: expected a string or a list of strings"),
+    ({"task": ["a", "b"]}, "task: 2 instructions for a batch of 1"),
+]
+
+
+@pytest.mark.parametrize(("changes", "message"), RAW_MALFORMATIONS)
+def test_raw_observations_are_checked_before_lerobots_steps(processors, policy, changes, message):
+    """Through the checkpoint's own preprocessor, as a robot loop or lerobot-eval calls it: our error, not the
+    normalizer's (a 7-wide state for a 4-wide policy raised a broadcasting RuntimeError there)."""
+    pre, _ = processors
+    with pytest.raises(BatchError, match=message):
+        policy.select_action(pre(raw(**changes)))
+
+
+def test_well_formed_raw_observations_pass_unbatched_and_batched(processors, policy):
+    pre, post = processors
+    for batch_size in (None, 3):
+        policy.reset()
+        action = post(policy.select_action(pre(raw(batch_size))))
+        assert action.shape == (batch_size or 1, ACTION_DIM) and torch.isfinite(action).all()
+
+
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        (torch.zeros(1, ACTION_DIM + 3), f"expected B x {ACTION_DIM}"),
+        (torch.full((1, ACTION_DIM), float("nan")), "action: contains NaN"),
+        (torch.zeros(1, ACTION_DIM, dtype=torch.long), "action: expected float"),
+    ],
+)
+def test_postprocessor_refuses_actions_it_cannot_unnormalise(processors, action, message):
+    _, post = processors
+    with pytest.raises(BatchError, match=message):
+        post(action)

@@ -30,7 +30,7 @@ from torch import Tensor
 from .configuration_retovla import RetoVLAConfig
 from .fast_inference import ChunkPlan, release, sdpa_attention
 from .registers import RegisterInjection, SpatialContextAggregator, append_registers
-from .validation import check_batch
+from .validation import check_batch, check_dataset_features
 
 logger = logging.getLogger(__name__)
 
@@ -205,6 +205,8 @@ class RetoVLAPolicy(SmolVLAPolicy):
         require_package("transformers", extra="smolvla")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
+        if kwargs.get("dataset_meta") is not None:  # lerobot-train: refuse a dataset that does not fit, before training
+            check_dataset_features(config, kwargs["dataset_meta"].features)
         self.config = config
         self.init_rtc_processor()
         self.model = RetoVLAFlowMatching(config, rtc_processor=self.rtc_processor)
