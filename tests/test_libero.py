@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from retovla.sim import libero_setup
-from retovla.sim.libero import SUITES, make_env, task_languages
+from retovla.sim.libero import CAMERA_KEYS, SUITES, make_env, task_languages
 from retovla.sim.libero_demos import (
     IMAGE_KEYS,
     LiberoDemoSettings,
@@ -228,3 +229,51 @@ def test_two_envs_in_one_process_each_render_their_own_scene():
     assert after_img.std() > 5
     a.close()
     b.close()
+
+
+def test_batched_evaluation_uses_each_init_state_once_and_labels_it(tiny_vlm, monkeypatch):
+    """`--batch-size 2`: the envs start from init states 0..3 once each (LeRobot's stride, no auto-reset
+    using one up), and every record names the init state its episode really started from (issue 14)."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.envs.libero import LiberoEnv
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+
+    from conftest import policy_fields
+    from lerobot_policy_retovla import RetoVLAConfig, make_retovla_pre_post_processors
+    from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+    from retovla.libero_eval import evaluate_libero
+
+    started = []  # (env, init state) of every genuine new rollout, read off LeRobot's own counter
+    original = LiberoEnv.reset
+
+    def spy(self, seed=None, **kwargs):
+        if (kwargs.get("options") or {}).get(NEW_ROLLOUT_OPTION):
+            started.append((id(self), self.init_state_id))
+        return original(self, seed=seed, **kwargs)
+
+    monkeypatch.setattr(LiberoEnv, "reset", spy)
+    inputs = {k: PolicyFeature(FeatureType.VISUAL, (3, SMALL, SMALL)) for k in CAMERA_KEYS.values()}
+    inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (8,))
+    fields = policy_fields(tiny_vlm, input_features=inputs, chunk_size=2, n_action_steps=2, num_steps=1)
+    fields["output_features"] = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    fields["resize_imgs_with_padding"] = (SMALL, SMALL)
+    config = RetoVLAConfig(**fields)
+    stats = {k: {"mean": torch.zeros(d), "std": torch.ones(d)} for k, d in (("observation.state", 8), ("action", 7))}
+    pre, post = make_retovla_pre_post_processors(config, stats)
+    torch.manual_seed(0)
+    policy = RetoVLAPolicy(config).eval()
+    results = evaluate_libero(
+        policy,
+        pre,
+        post,
+        "libero_spatial",
+        [0],
+        episodes=4,
+        image_size=SMALL,
+        fast_render=True,
+        episode_length=3,
+        batch_size=2,
+        progress=False,
+    )
+    assert sorted(state for _, state in started) == [0, 1, 2, 3]
+    assert sorted(r["init_state"] for r in results["episodes"]) == [0, 1, 2, 3]

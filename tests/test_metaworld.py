@@ -76,14 +76,38 @@ def test_scripted_expert_through_the_harness_reaches_its_success_rate():
     assert results["tasks"]["drawer-close-v3"]["successes"] == 3
 
 
-def test_harness_reports_failure_of_a_policy_that_does_nothing():
-    class Still(ScriptedExpertPolicy):
-        def select_action(self, batch, **kwargs):
-            return torch.zeros(len(self.envs), 4)
+class Still(ScriptedExpertPolicy):
+    def select_action(self, batch, **kwargs):
+        return torch.zeros(len(self.envs), 4)
 
+
+def test_harness_reports_failure_of_a_policy_that_does_nothing():
     settings = EnvSettings(cameras=("corner2",), image_size=32, episode_length=30)
     results = evaluate(Still(), *identity_processors(), (TASK,), 2, settings)
     assert results["tasks"][TASK]["successes"] == 0 and len(results["episodes"]) == 2
+
+
+def test_evaluation_seed_sets_where_episodes_start():
+    """`seed` is the first episode's env seed (a validation range is another base), not only the policy noise:
+    the episodes start from seed, seed + 1, ... and the scene differs from the default range (issue 14)."""
+    class FirstFrames(Still):  # the first image of every episode
+        def reset(self):
+            self.frames, self.first = getattr(self, "frames", []), True
+
+        def select_action(self, batch, **kwargs):
+            if self.first:
+                self.frames.append(batch["observation.image"].clone())
+                self.first = False
+            return super().select_action(batch)
+
+    settings = EnvSettings(cameras=("corner2",), image_size=32, episode_length=2)
+    base, other = FirstFrames(), FirstFrames()
+    base_results = evaluate(base, *identity_processors(), (TASK,), 2, settings)
+    other_results = evaluate(other, *identity_processors(), (TASK,), 2, settings, seed=EVAL_SEED_BASE + 50)
+    assert [r["seed"] for r in base_results["episodes"]] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
+    assert [r["seed"] for r in other_results["episodes"]] == [EVAL_SEED_BASE + 50, EVAL_SEED_BASE + 51]
+    assert len(base.frames) == len(other.frames) == 2
+    assert not torch.equal(base.frames[0], other.frames[0])  # another scene: the seed reached the env
 
 
 def test_trained_checkpoint_evaluates_without_renaming(dataset, tiny_vlm, tmp_path):

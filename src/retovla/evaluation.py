@@ -152,10 +152,11 @@ def evaluate(
     seed: int = EVAL_SEED_BASE,
     progress: str | None = None,
 ) -> dict:
-    """Run `episodes` held-out episodes per task; return {"episodes": [...], "tasks": {...}, ...}.
+    """Run `episodes` episodes per task; return {"episodes": [...], "tasks": {...}, ...}.
 
-    The policy's sampling noise is seeded with `seed` at the start of every task, so a rerun gives
-    the same episodes.
+    Episode i of every task starts from env seed `seed + i` (default: the held-out evaluation seeds;
+    a validation range is another base), and the policy's sampling noise is seeded with `seed` at the
+    start of every task, so a rerun gives the same episodes.
     """
     import gymnasium as gym
     from lerobot.scripts.lerobot_eval import eval_policy
@@ -180,7 +181,7 @@ def evaluate(
                 n_episodes=episodes,
                 max_episodes_rendered=videos_per_task,
                 videos_dir=out_dir,
-                start_seed=EVAL_SEED_BASE,
+                start_seed=seed,
             )
         vec.close()
         for ep in result["per_episode"]:

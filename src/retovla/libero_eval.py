@@ -57,7 +57,6 @@ def evaluate_libero(
     progress: bool = True,
 ) -> dict:
     """Evaluate on `episodes` init states (0..episodes-1) of each task; return per-episode records + protocol."""
-    import gymnasium as gym
     from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
     from lerobot.scripts.lerobot_eval import eval_policy
     from tqdm import tqdm
@@ -77,20 +76,8 @@ def evaluate_libero(
     env_pre, env_post = LiberoEnvConfig(task=suite).get_env_processors()
     records, languages, started = [], {}, time.perf_counter()
     for task_id in tqdm(task_ids, desc=f"{suite} tasks", unit="task", disable=not progress):
-        factories = [
-            lambda i=i, t=task_id: make_env(
-                suite,
-                t,
-                image_size=image_size,
-                init_states=True,
-                episode_index=i,
-                fast_render=fast_render,
-                episode_length=episode_length,
-            )
-            for i in range(batch_size)
-        ]
-        vec = gym.vector.SyncVectorEnv(factories, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
-        languages[task_id] = vec.envs[0].task_description
+        vec = _vector_env(suite, task_id, batch_size, image_size, fast_render, episode_length)
+        languages[task_id] = vec.envs[0].unwrapped.task_description
         torch.manual_seed(seed)
         with torch.no_grad():
             result = eval_policy(
@@ -103,16 +90,12 @@ def evaluate_libero(
                 n_episodes=episodes,
                 start_seed=seed,
             )
+        used = [env.unwrapped.used_init_states for env in vec.envs]
         vec.close()
         for ep in result["per_episode"]:
-            records.append(
-                {
-                    "suite": suite,
-                    "task_id": task_id,
-                    "init_state": int(ep["episode_ix"]),
-                    "success": bool(ep["success"]),
-                }
-            )
+            batch, env = divmod(int(ep["episode_ix"]), batch_size)  # eval_policy's order: batch by batch
+            state = used[env][batch]  # the init state this episode really started from
+            records.append({"suite": suite, "task_id": task_id, "init_state": state, "success": bool(ep["success"])})
     seconds = time.perf_counter() - started
     return {
         "suite": suite,
@@ -132,6 +115,23 @@ def evaluate_libero(
         "seconds": seconds,
         "episodes_per_minute": 60 * len(records) / seconds,
     }
+
+
+def _vector_env(suite: str, task_id: int, batch_size: int, image_size: int, fast_render: bool, episode_length: int):
+    """`batch_size` envs of one task; env j starts from init states j, j + batch_size, ... (LeRobot's stride).
+
+    Each env is wrapped in LeRobot's `FreezeAfterEpisodeEnd` (lerobot.envs.utils): a finished sub-env is
+    neither stepped nor auto-reset until the next rollout (Gymnasium's auto-reset would use up an init state).
+    """
+    import gymnasium as gym
+    from lerobot.envs.utils import FreezeAfterEpisodeEnd
+
+    def factory(i: int):
+        env = make_env(suite, task_id, image_size, True, i, fast_render, episode_length, n_envs=batch_size)
+        return FreezeAfterEpisodeEnd(env)
+
+    factories = [lambda i=i: factory(i) for i in range(batch_size)]
+    return gym.vector.SyncVectorEnv(factories, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
 def summarize(records: list[dict]) -> dict[str, dict]:

@@ -62,6 +62,11 @@ class FastLiberoEnv(LiberoEnv):
     def __init__(self, *args, fast_render: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.fast_render = fast_render
+        self.used_init_states: list[int] = []  # the init state of every reset, in order
+
+    def _note_init_state(self) -> None:
+        if self.init_states and self._init_states is not None:  # LeRobot has advanced init_state_id by its stride
+            self.used_init_states.append((self.init_state_id - self._reset_stride) % len(self._init_states))
 
     def _make_current(self) -> None:
         """Make this env's GL context current: robosuite renders into whichever context is current, so
@@ -77,6 +82,7 @@ class FastLiberoEnv(LiberoEnv):
     def reset(self, seed=None, **kwargs):
         self._make_current()
         observation, info = super().reset(seed=seed, **kwargs)
+        self._note_init_state()
         if self.fast_render:
             self._apply_fast_render()
             observation = self._format_raw_obs(self._env.env._get_observations(force_update=True))
@@ -109,8 +115,13 @@ def make_env(
     episode_index: int = 0,
     fast_render: bool = False,
     episode_length: int | None = None,
+    n_envs: int = 1,
 ) -> FastLiberoEnv:
-    """One LIBERO task env with LeRobot's observation layout (two cameras, `pixels_agent_pos`)."""
+    """One LIBERO task env with LeRobot's observation layout (two cameras, `pixels_agent_pos`).
+
+    With `init_states`, its first reset takes init state `episode_index` and every later reset the one
+    `n_envs` further on (LeRobot's stride), so `n_envs` envs of a vector env with episode indices
+    0..n_envs-1 cover the init states 0, 1, 2, ... once each."""
     return FastLiberoEnv(
         task_suite(suite),
         task_id,
@@ -121,5 +132,6 @@ def make_env(
         init_states=init_states,
         episode_index=episode_index,
         episode_length=episode_length,
+        n_envs=n_envs,
         fast_render=fast_render,
     )
