@@ -22,7 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
 
-from retovla.sim.libero import make_env
+from retovla.suites.libero.env import make_env
 
 
 def step_rates(size: int, steps: int, reps: int) -> dict:

@@ -24,9 +24,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from retovla.evaluation import ScriptedExpertPolicy, evaluate, identity_processors
-from retovla.sim.demos import generate_dataset
-from retovla.sim.metaworld import EnvSettings, camera_keys, make_env, suite_tasks
+from retovla.evaluation import identity_processors
+from retovla.suites.metaworld.demos import generate_dataset
+from retovla.suites.metaworld.env import EnvSettings, camera_keys, make_env, suite_tasks
+from retovla.suites.metaworld.evaluation import ScriptedExpertPolicy, evaluate
 
 
 def render_fps(size: int, reps: int) -> dict:

@@ -12,7 +12,7 @@ import argparse
 import numpy as np
 from PIL import Image
 
-from retovla.sim.metaworld import CAMERAS, EnvSettings, make_env, suite_tasks
+from retovla.suites.metaworld.env import CAMERAS, EnvSettings, make_env, suite_tasks
 
 
 def main() -> None:

@@ -160,7 +160,7 @@ def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
 
     from lerobot_policy_retovla import make_retovla_pre_post_processors
     from retovla.analysis.run import rollout_masses
-    from retovla.sim.metaworld import EnvSettings
+    from retovla.suites import EvalRun, get_suite
 
     fields = policy_fields(tiny_vlm)
     fields["input_features"] = {
@@ -172,8 +172,8 @@ def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
     policy = RetoVLAPolicy(cfg)
     stats = {k: {"mean": torch.zeros(4), "std": torch.ones(4)} for k in ("observation.state", "action")}
     pre, post = make_retovla_pre_post_processors(cfg, stats)
-    settings = EnvSettings(cameras=("corner2",), image_size=64, episode_length=8)
-    result = rollout_masses(policy, pre, post, ["button-press-topdown-v3"], 2, settings)
+    suite = get_suite("metaworld:button-press-topdown-v3")
+    result = rollout_masses(policy, pre, post, suite, EvalRun(episodes=2, episode_length=8))
     assert len(result["episodes"]) == 2
     for ep in result["episodes"]:
         assert ep["M_reg"] + ep["M_img"] + ep["M_rest"] == pytest.approx(1.0, abs=1e-5) and ep["M_reg"] > 0

@@ -13,7 +13,7 @@ from conftest import policy_fields
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.data_check import check_dataset
-from retovla.synthetic import make_toy_dataset
+from retovla.suites.toy.task import make_toy_dataset
 
 
 def digest(folder):

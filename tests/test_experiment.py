@@ -23,9 +23,8 @@ def test_mcnemar_exact():
 
 def test_compare_pairs_by_seed_and_pools_over_training_seeds():
     def run(seed, k, wins):
-        episodes = [{"task": "t", "seed": 100 + i, "success": w} for i, w in enumerate(wins)]
-        rate = sum(wins) / len(wins)
-        return {"seed": seed, "k": k, "eval": {"episodes": episodes, "tasks": {"t": {"rate": rate}}}}
+        episodes = [{"task": "t", "start": 100 + i, "success": w} for i, w in enumerate(wins)]
+        return {"seed": seed, "k": k, "eval": {"episodes": episodes}}
 
     runs = [run(0, 0, [1, 0, 0, 0]), run(0, 2, [1, 1, 1, 0]), run(1, 0, [0, 0, 0, 0]), run(1, 2, [0, 1, 0, 0])]
     cmp = compare(runs, ["t"], 0, 2)
@@ -67,7 +66,8 @@ def test_main_job_report_contents(minimal_run):
     assert commands.count("lerobot.scripts.lerobot_train") == 2 and "--policy.num_register_tokens=2" in commands
     for k in (0, 2):
         results = json.loads((out / "eval" / "seed0" / f"k{k}.json").read_text())
-        assert [e["seed"] for e in results["episodes"]] == [1_000_000, 1_000_001]
+        assert [e["start"] for e in results["episodes"]] == [1_000_000, 1_000_001]
+        assert results["suite"] == "metaworld:button-press-topdown-v3"
 
 
 def test_gate_curve_is_logged(minimal_run):
@@ -94,11 +94,12 @@ def test_interrupted_training_resumes_from_its_last_checkpoint(minimal_run, tiny
     settings, out, _ = minimal_run
     from retovla.experiment import build_data
 
-    data = build_data(settings, out)
+    suite = settings.make_suite()
+    data = build_data(settings, suite, out)
     run = out / "train" / "seed0" / "k2"
     first = json.loads((run / "done.json").read_text())
     (run / "done.json").unlink()  # what a kill after the last checkpoint leaves behind
-    record = train(settings, data, tiny_vlm, 0, 2, out)
+    record = train(settings, suite, data, tiny_vlm, 0, 2, out)
     assert record["command"] == first["command"]
     assert any("resume" in log for log in record["logs"])
     resumed = Path(next(log for log in record["logs"] if "resume" in log))
@@ -131,7 +132,7 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
 
     settings, out, _ = minimal_run
     ckpt = out / "train" / "seed0" / "k{}" / "lerobot" / "checkpoints" / "last" / "pretrained_model"
-    data = build_data(settings, out)
+    data = build_data(settings, settings.make_suite(), out)
     folder = tmp_path / "analysis"
     main(
         [
@@ -146,7 +147,7 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
             "--rollouts",
             "1",
             "--suite",
-            "button-press-topdown-v3",
+            "metaworld:button-press-topdown-v3",
             "--episode-length",
             "10",
             "--out",
@@ -167,6 +168,6 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
     assert result["noise_rollouts"]["episodes"] == 1 and len(result["rollouts"]["paired_delta_M_img"]) == 1
     # the clean rollouts are the main job's held-out episodes: same seeds, same outcomes
     evaluated = json.loads((out / "eval" / "seed0" / "k2.json").read_text())["episodes"][:1]
-    assert [(e["seed"], e["success"]) for e in result["rollouts"]["episodes"]] == [
-        (e["seed"], e["success"]) for e in evaluated
+    assert [(e["start"], e["success"]) for e in result["rollouts"]["episodes"]] == [
+        (e["start"], e["success"]) for e in evaluated
     ]

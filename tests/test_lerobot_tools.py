@@ -9,7 +9,7 @@ from lerobot.policies.factory import make_pre_post_processors
 
 from conftest import IMG, train_policy
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
-from retovla.synthetic import make_toy_dataset
+from retovla.suites.toy.task import make_toy_dataset
 from retovla.training import lerobot_train_command, run_lerobot_train
 from test_dtypes import BF16_LAYOUT, assert_fast_matches, dtype_layout
 

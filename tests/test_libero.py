@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 import torch
 
-from retovla.sim import libero_setup
-from retovla.sim.libero import CAMERA_KEYS, SUITES, make_env, task_languages
-from retovla.sim.libero_demos import (
+from retovla.suites.libero import setup as libero_setup
+from retovla.suites.libero.demos import (
     IMAGE_KEYS,
     LiberoDemoSettings,
     generate_libero_dataset,
     generation_table,
     policy_frame,
 )
-from retovla.sim.libero_expert import PickPlaceExpert, UnsupportedTaskError, parse_goal
+from retovla.suites.libero.env import CAMERA_KEYS, SUITES, make_env, task_languages
+from retovla.suites.libero.expert import PickPlaceExpert, UnsupportedTaskError, parse_goal
 
 SMALL = 48  # px: enough for the simulator tests, quick to render
 
@@ -166,9 +166,9 @@ def test_generation_refuses_bad_input(tmp_path, libero_dataset):
 
 
 def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny_vlm, tmp_path):
-    """lerobot-train on the recorded demos -> checkpoint -> `retovla libero evaluate` -> tables."""
+    """lerobot-train on the recorded demos -> checkpoint -> `retovla evaluate --suite libero:...` -> tables."""
     from conftest import train_policy
-    from retovla.libero_tables import tables_markdown
+    from retovla.suites.libero.tables import tables_markdown
     from retovla.training import lerobot_train_command, run_lerobot_train
 
     root, _, _ = libero_dataset
@@ -177,16 +177,17 @@ def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny
     )
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
     out = tmp_path / "eval.json"
-    cmd = [sys.executable, "-m", "retovla.cli", "libero", "evaluate", str(ckpt), "--tasks", "0", "--episodes", "2"]
-    cmd += ["--episode-length", "6", "--fast-render", "--n-action-steps", "2", "--out", str(out)]
+    cmd = [sys.executable, "-m", "retovla.cli", "evaluate", str(ckpt), "--suite", "libero:libero_spatial"]
+    cmd += ["--tasks", "0", "--episodes", "2", "--episode-length", "6", "--option", "fast_render=true"]
+    cmd += ["--n-action-steps", "2", "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads(out.read_text())
-    assert [(r["task_id"], r["init_state"]) for r in results["episodes"]] == [(0, 0), (0, 1)]
+    assert [(r["task"], r["start"]) for r in results["episodes"]] == [("libero_spatial/0", 0), ("libero_spatial/0", 1)]
     protocol = results["protocol"]
     assert protocol["n_action_steps"] == 2 and protocol["episode_length"] == 6 and protocol["image_size"] == SMALL
     assert "| **MSR** |" in tables_markdown([results], [results])
-    bad = subprocess.run([*cmd[:6], "--episodes", "51"], capture_output=True, text=True)
+    bad = subprocess.run([*cmd[:7], "--episodes", "51"], capture_output=True, text=True)
     assert bad.returncode == 1 and "50 init states per task" in bad.stderr
     # plain lerobot-eval finds the plugin and runs LIBERO offline on the bundled assets (no LIBERO_CONFIG_PATH)
     lerobot_eval = Path(sys.executable).with_name("lerobot-eval")
@@ -212,7 +213,7 @@ def test_main_job_libero_preset_end_to_end(tmp_path):
     assert "### In the paper's format (LIBERO appendix tables)" in text and "| LIBERO-Spatial |" in text
     results = json.loads((tmp_path / "eval" / "seed0" / "k2.json").read_text())
     assert results["protocol"]["init_states"].startswith("LIBERO's fixed init states 0..0")
-    assert [(e["task"], e["seed"]) for e in results["episodes"]] == [("libero_spatial/0", 0)]
+    assert [(e["task"], e["start"]) for e in results["episodes"]] == [("libero_spatial/0", 0)]
 
 
 def test_two_envs_in_one_process_each_render_their_own_scene():
@@ -241,7 +242,7 @@ def test_batched_evaluation_uses_each_init_state_once_and_labels_it(tiny_vlm, mo
     from conftest import policy_fields
     from lerobot_policy_retovla import RetoVLAConfig, make_retovla_pre_post_processors
     from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
-    from retovla.libero_eval import evaluate_libero
+    from retovla.suites.libero.evaluation import evaluate_libero
 
     started = []  # (env, init state) of every genuine new rollout, read off LeRobot's own counter
     original = LiberoEnv.reset

@@ -6,17 +6,18 @@ import json
 
 import pytest
 
-from retovla.libero_tables import compare_suite, load_results, tables_markdown
+from retovla.compare import outcomes
+from retovla.evaluation import load_results
 from retovla.stats import paired_difference_interval
+from retovla.suites.base import episode
+from retovla.suites.libero.tables import compare_suite, tables_markdown
 
 
 def _results(suite: str, outcomes: dict[int, list[bool]]) -> dict:
     return {
         "suite": suite,
         "episodes": [
-            {"suite": suite, "task_id": t, "init_state": i, "success": s}
-            for t, wins in outcomes.items()
-            for i, s in enumerate(wins)
+            episode(f"{suite}/{t}", i, s, task_id=t) for t, wins in outcomes.items() for i, s in enumerate(wins)
         ],
     }
 
@@ -44,14 +45,12 @@ def test_paired_interval_brackets_the_change_and_uses_the_pairing():
 def test_table_on_a_known_input():
     base = _results("libero_spatial", {0: [True] * 8 + [False] * 2, 1: [True] * 4 + [False] * 6})
     cand = _results("libero_spatial", {0: [True] * 9 + [False], 1: [True] * 7 + [False] * 3})
-    from retovla.libero_tables import _outcomes
-
-    cmp = compare_suite(_outcomes([base]), _outcomes([cand]), "libero_spatial")
-    assert cmp["tasks"][0]["base"] == 0.8 and cmp["tasks"][0]["cand"] == 0.9
+    cmp = compare_suite(outcomes([base]), outcomes([cand]), "libero_spatial")
+    assert cmp["tasks"][0]["base_rate"] == 0.8 and cmp["tasks"][0]["new_rate"] == 0.9
     assert cmp["tasks"][1]["delta"] == pytest.approx(0.3)
     assert cmp["tasks"][1]["mcnemar"] == {"only_first": 0, "only_second": 3, "pvalue": 0.25}
     m = cmp["msr"]
-    assert m["base"] == pytest.approx(0.6) and m["cand"] == pytest.approx(0.8)
+    assert m["base"] == pytest.approx(0.6) and m["new"] == pytest.approx(0.8)
     assert m["base_std"] == pytest.approx(0.2) and m["delta"] == pytest.approx(0.2)
     text = tables_markdown([base], [cand])
     assert "| LIBERO-Spatial | 60.0% | 80.0% | +20.0%p" in text
@@ -72,5 +71,20 @@ def test_table_pairs_by_init_state_and_rejects_unrelated_files(tmp_path):
     other.write_text(json.dumps({"tasks": {}}))
     with pytest.raises(ValueError, match="no 'episodes' records"):
         load_results(other)
-    with pytest.raises(FileNotFoundError, match="retovla libero evaluate"):
+    with pytest.raises(FileNotFoundError, match="retovla evaluate"):
         load_results(tmp_path / "missing.json")
+
+
+def test_cli_tables_uses_the_one_comparison_and_adds_the_suites_tables(tmp_path, capsys):
+    """`retovla tables`: the report's paired table for any suite, plus LIBERO's appendix-format tables."""
+    from retovla.cli import main
+
+    base = _results("libero_spatial", {0: [True] * 8 + [False] * 2, 1: [True] * 4 + [False] * 6})
+    cand = _results("libero_spatial", {0: [True] * 9 + [False], 1: [True] * 7 + [False] * 3})
+    for name, data in (("base", base), ("cand", cand)):
+        (tmp_path / f"{name}.json").write_text(json.dumps({**data, "suite": "libero:libero_spatial"}))
+    main(["tables", "--baseline", str(tmp_path / "base.json"), "--candidate", str(tmp_path / "cand.json")])
+    text = capsys.readouterr().out
+    assert "## libero:libero_spatial" in text and "| libero_spatial/1 | 40.0% [16.8%, 68.7%] |" in text
+    assert "| **MSR** (mean ± std over tasks) | 60.0% ± 20.0 | 80.0% ± 10.0 | +20.0%p" in text
+    assert "| LIBERO-Spatial | 60.0% | 80.0% | +20.0%p" in text  # the suite's own table, same numbers

@@ -7,15 +7,10 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
 from conftest import IMG, train_policy
-from retovla.evaluation import (
-    ScriptedExpertPolicy,
-    evaluate,
-    identity_processors,
-    load_checkpoint,
-    settings_for_policy,
-)
-from retovla.sim.demos import generate_dataset
-from retovla.sim.metaworld import EVAL_SEED_BASE, SUITES, EnvSettings, make_env, suite_tasks
+from retovla.evaluation import identity_processors, load_checkpoint
+from retovla.suites.metaworld.demos import generate_dataset
+from retovla.suites.metaworld.env import EVAL_SEED_BASE, SUITES, EnvSettings, make_env, suite_tasks
+from retovla.suites.metaworld.evaluation import ScriptedExpertPolicy, evaluate, settings_for_policy
 from retovla.training import lerobot_train_command, run_lerobot_train
 
 TASK = "button-press-topdown-v3"
@@ -90,6 +85,7 @@ def test_harness_reports_failure_of_a_policy_that_does_nothing():
 def test_evaluation_seed_sets_where_episodes_start():
     """`seed` is the first episode's env seed (a validation range is another base), not only the policy noise:
     the episodes start from seed, seed + 1, ... and the scene differs from the default range (issue 14)."""
+
     class FirstFrames(Still):  # the first image of every episode
         def reset(self):
             self.frames, self.first = getattr(self, "frames", []), True
@@ -150,7 +146,17 @@ def test_cli_evaluates_a_checkpoint_in_a_fresh_process_with_video(dataset, tiny_
     )
     ckpt = run_lerobot_train(args, log_file=tmp_path / "train.log")
     out = tmp_path / "eval" / "eval.json"
-    cmd = [sys.executable, "-m", "retovla.cli", "evaluate", str(ckpt), "--suite", TASK, "--episodes", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "retovla.cli",
+        "evaluate",
+        str(ckpt),
+        "--suite",
+        f"metaworld:{TASK}",
+        "--episodes",
+        "1",
+    ]
     cmd += ["--episode-length", "10", "--videos", "1", "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]

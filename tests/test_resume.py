@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 
 from conftest import train_policy
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
-from retovla.synthetic import make_toy_dataset
+from retovla.suites.toy.task import make_toy_dataset
 from retovla.training import lerobot_train_command, run_lerobot_train
 
 STEPS, SAVE = 12, 4

@@ -1,16 +1,18 @@
 """The toolkit around the policy: toy data, statistics, CLI and the quick demo at a minimal budget."""
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 
-from retovla import synthetic
 from retovla.cli import build_parser, main
-from retovla.demo import DemoSettings, run_demo
 from retovla.stats import wilson_interval
+from retovla.suites.toy import task as synthetic
 
 
 def test_toy_dataset_round_trips_and_state_holds_no_target(tmp_path):
@@ -61,21 +63,52 @@ def test_cli_tiny_vlm_prints_its_stable_path(capsys, tiny_vlm):
 
 
 def test_demo_runs_end_to_end_and_reuses_finished_phases(tmp_path, tiny_vlm):
-    settings = DemoSettings(out=tmp_path / "demo", steps=4, batch_size=4, episodes=2, frames=6, eval_episodes=2)
-    report = run_demo(settings)
+    """`retovla demo` is the main job on the toy suite: the paper-format table, and a rerun reuses every phase."""
+    from retovla.experiment import preset, run_experiment
+
+    settings = preset("demo", steps=4, batch_size=4, episodes_per_task=2, eval_episodes=2, suite_options={"frames": 6})
+    report = run_experiment(settings, tmp_path / "demo", command="retovla demo")
     text = report.read_text()
-    assert "| SmolVLA | 0 |" in text and "| RetoVLA | 2 |" in text and "95% Wilson CI" in text
-    results = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert [row["K"] for row in results["rows"]] == [0, 2]
-    assert all(row["episodes"] == 2 for row in results["rows"])
-    first = {row["K"]: row["train_s"] for row in results["rows"]}
-    run_demo(settings)  # a rerun with the same settings reuses the checkpoints
-    again = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert {row["K"]: row["train_s"] for row in again["rows"]} == first
-    assert again["wall_s"] < results["wall_s"]
+    assert "# SmolVLA vs RetoVLA on the toy spatial task" in text and "| toy |" in text and "McNemar" in text
+    results = json.loads((tmp_path / "demo" / "eval" / "seed0" / "k2.json").read_text())
+    assert [e["start"] for e in results["episodes"]] == [10_000, 10_001] and results["suite"] == "toy"
+    trained = {p: p.stat().st_mtime_ns for p in (tmp_path / "demo" / "train").rglob("model.safetensors")}
+    run_experiment(settings, tmp_path / "demo")
+    assert (
+        trained
+        and {p: p.stat().st_mtime_ns for p in (tmp_path / "demo" / "train").rglob("model.safetensors")} == trained
+    )
+
+
+def test_suite_registry_spells_every_suite_one_way():
+    from retovla.suites import get_suite
+
+    assert get_suite("metaworld:spatial-mini").tasks() == ["button-press-topdown-v3", "drawer-close-v3"]
+    assert get_suite("metaworld:spatial", {"cameras": "corner2,topview"}).options.cameras == ("corner2", "topview")
+    assert get_suite("libero:libero_object", tasks="0,3").tasks() == ["libero_object/0", "libero_object/3"]
+    assert get_suite("toy").spec == "toy"
+    with pytest.raises(ValueError, match="Unknown suite 'mujoco'"):
+        get_suite("mujoco:spatial")
+    with pytest.raises(ValueError, match="this suite's options are: fast_render"):
+        get_suite("libero:libero_spatial", {"cameras": "x"})
+    with pytest.raises(ValueError, match="Unknown LIBERO suite"):
+        get_suite("libero:libero_99")
+
+
+def test_importing_the_toolkit_has_no_side_effects(tmp_path):
+    """No module writes files, links assets or sets MUJOCO_GL when imported (issue 14): that happens at use."""
+    code = (
+        "import os, pkgutil, importlib, retovla\n"
+        "for m in pkgutil.walk_packages(retovla.__path__, 'retovla.'): importlib.import_module(m.name)\n"
+        "assert 'MUJOCO_GL' not in os.environ, 'MUJOCO_GL set at import'\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"} | {"RETOVLA_HOME": str(tmp_path / "home")}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert not (tmp_path / "home").exists()
 
 
 def test_register_noise_needs_registers(capsys):
     with pytest.raises(SystemExit):
-        main(["evaluate", "expert", "--suite", "button-press-topdown-v3", "--register-noise", "1.0"])
+        main(["evaluate", "expert", "--suite", "metaworld:button-press-topdown-v3", "--register-noise", "1.0"])
     assert "--register-noise needs a RetoVLA checkpoint with registers" in capsys.readouterr().err

@@ -16,57 +16,53 @@ def _tiny_vlm(args: argparse.Namespace) -> None:
     print(ensure_tiny_vlm(args.preset, rebuild=args.rebuild))
 
 
-def _demo(args: argparse.Namespace) -> None:
-    from .demo import DemoSettings, run_demo
+def _suite(args: argparse.Namespace):
+    """The suite `--suite` names, with `--tasks` and `--option KEY=VALUE` (the suite's own settings)."""
+    from .suites import get_suite
 
-    settings = DemoSettings(
-        out=Path(args.out),
-        steps=args.steps,
-        episodes=args.episodes,
-        eval_episodes=args.eval_episodes,
-        seed=args.seed,
-        fresh=args.fresh,
-    )
-    report = run_demo(settings)
-    print(report.read_text())
-    print(f"report: {report}")
+    return get_suite(args.suite, _options(args.option), args.tasks)
+
+
+def _options(pairs: list[str] | None) -> dict:
+    options = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--option takes KEY=VALUE (e.g. cameras=corner2,topview); got {pair!r}.")
+        options[key.strip().replace("-", "_")] = _option_value(value.strip())
+    return options
+
+
+def _option_value(text: str):
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    if "," in text:
+        return tuple(part.strip() for part in text.split(",") if part.strip())
+    try:
+        return int(text)
+    except ValueError:
+        return text
 
 
 def _generate(args: argparse.Namespace) -> None:
-    from .sim.demos import generate_dataset
-    from .sim.metaworld import EnvSettings, suite_tasks
+    from .suites import DataBudget
 
-    settings = EnvSettings(
-        cameras=tuple(c.strip() for c in args.cameras.split(",")),
-        image_size=args.image_size,
-        episode_length=args.episode_length,
-    )
-    _, report = generate_dataset(args.out, suite_tasks(args.suite), args.episodes, settings, args.action_noise)
-    for task, r in report.tasks.items():
-        print(f"{task}: kept {r['successes']}/{r['attempts']} expert episodes, {r['frames']} frames")
-    rate = 60 * report.episodes / report.seconds
-    print(f"{report.episodes} episodes in {report.seconds:.0f} s ({rate:.1f}/min) -> {args.out}")
+    suite = _suite(args)
+    report = suite.build_data(Path(args.out), DataBudget(args.episodes, args.image_size, args.action_noise))
+    for task, r in report.get("tasks", {}).items():
+        print(f"{task}: kept {r.get('successes', r.get('episodes'))}/{r.get('attempts', '?')} expert episodes")
+    print(f"{suite.spec}: demonstrations in {report['seconds']:.0f} s -> {args.out}")
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from .evaluation import (
-        ScriptedExpertPolicy,
-        evaluate,
-        identity_processors,
-        load_checkpoint,
-        results_table,
-        save_results,
-        settings_for_policy,
-    )
-    from .sim.metaworld import EnvSettings, suite_tasks
+    from .evaluation import load_checkpoint, results_table, save_results, summarize_tasks
+    from .suites import EvalRun
 
+    suite = _suite(args)
     if args.checkpoint == "expert":
-        policy, (pre, post) = ScriptedExpertPolicy(), identity_processors()
-        cameras = tuple(c.strip() for c in args.cameras.split(","))
-        settings = EnvSettings(cameras=cameras, image_size=args.image_size, episode_length=args.episode_length)
+        policy, pre, post = suite.expert()
     else:
         policy, pre, post = load_checkpoint(args.checkpoint, args.n_action_steps, args.device)
-        settings = settings_for_policy(policy, args.episode_length)
     noise = contextlib.nullcontext()
     if args.register_noise:
         from .analysis.attention import register_noise
@@ -74,27 +70,33 @@ def _evaluate(args: argparse.Namespace) -> None:
         if getattr(getattr(policy, "model", None), "spatial_aggregator", None) is None:
             raise ValueError("--register-noise needs a RetoVLA checkpoint with registers (K > 0).")
         noise = register_noise(policy, scale=args.register_noise)
+    videos_dir = args.videos_dir or str(Path(args.out).parent / "videos")
+    run = EvalRun(
+        args.episodes, args.start, args.episode_length, args.image_size, args.batch_size, args.videos, videos_dir
+    )
     with noise:
-        results = evaluate(
-            policy,
-            pre,
-            post,
-            suite_tasks(args.suite),
-            args.episodes,
-            settings,
-            batch_size=args.batch_size,
-            videos_dir=args.videos_dir or str(Path(args.out).parent / "videos"),
-            videos_per_task=args.videos,
-        )
-    results["checkpoint"] = str(args.checkpoint)
-    results["register_noise"] = args.register_noise
+        results = suite.evaluate(policy, pre, post, run)
+    results |= {"checkpoint": str(args.checkpoint), "register_noise": args.register_noise}
     save_results(results, args.out)
-    print(results_table(results))
-    print(f"{len(results['episodes'])} episodes, {results['episodes_per_minute']:.1f}/min -> {args.out}")
+    print(results_table(summarize_tasks(results["episodes"], suite.tasks())))
+    print(f"{len(results['episodes'])} episodes in {results['seconds']:.0f} s -> {args.out}")
+
+
+def _tables(args: argparse.Namespace) -> None:
+    from .evaluation import load_results
+    from .report import comparison_tables
+
+    text = comparison_tables(
+        [load_results(p) for p in args.baseline], [load_results(p) for p in args.candidate], args.candidate_name
+    )
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    print(text)
 
 
 def _run(args: argparse.Namespace) -> None:
-    from .experiment import preset, run_experiment
+    from .experiment import PRESETS, preset, run_experiment
 
     overrides = {
         name: value
@@ -103,17 +105,16 @@ def _run(args: argparse.Namespace) -> None:
             "episodes_per_task": args.episodes,
             "eval_episodes": args.eval_episodes,
             "suite": args.suite,
+            "tasks": args.tasks,
             "device": args.device,
             "gpus": args.gpus,
         }.items()
         if value is not None
     }
+    if args.option:
+        overrides["suite_options"] = {**PRESETS[args.preset].get("suite_options", {}), **_options(args.option)}
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
-    if args.libero_tasks is not None:
-        overrides["libero_tasks"] = tuple(int(t) for t in args.libero_tasks.split(","))
-    if args.cameras is not None:
-        overrides["cameras"] = tuple(c.strip() for c in args.cameras.split(","))
     if args.registers is not None:
         ks = tuple(int(k) for k in args.registers.split(","))
         if 0 not in ks or len(ks) < 2:
@@ -124,6 +125,14 @@ def _run(args: argparse.Namespace) -> None:
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
     print(report.read_text())
     print(f"report: {report}")
+
+
+def _demo(args: argparse.Namespace) -> None:
+    """`retovla demo` is `retovla run --preset demo --out runs/demo`."""
+    args.preset = "demo"
+    for name in ("suite", "tasks", "option", "seeds", "registers", "device", "gpus"):
+        setattr(args, name, None)
+    _run(args)
 
 
 def _analyze(args: argparse.Namespace) -> None:
@@ -161,6 +170,24 @@ def _check_data(args: argparse.Namespace) -> None:
     print(f"{args.dataset}: no problems found")
 
 
+SUITE_HELP = "a suite, SUITE[:SELECTION]: metaworld:spatial (or metaworld:push-v3,reach-v3), libero:libero_spatial, toy"
+
+
+def _suite_arguments(parser: argparse.ArgumentParser, default: str | None = "metaworld:spatial") -> None:
+    """--suite, --tasks and --option: one spelling of a suite for every command."""
+    shown = f" (default: {default})" if default else " (default: the preset's)"
+    parser.add_argument("--suite", default=default, help=SUITE_HELP + shown)
+    parser.add_argument("--tasks", default=None, help="some of the suite's tasks (LIBERO: indices such as 0,3)")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="a suite option, repeatable: metaworld cameras=corner2,topview episode_length=150; libero "
+        "fast_render=false; toy frames=12",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
@@ -182,28 +209,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "run",
-        help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on Meta-World or LIBERO, evaluate, report",
-        description="Builds the tiny VLM and the scripted-expert demonstrations, trains both policies with "
-        "lerobot-train (same data, seeds, steps), evaluates them closed-loop on held-out seeds and writes "
-        "OUT/report/report.md with the per-task table (Wilson intervals, paired McNemar tests) and plots. "
+        help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on a suite, evaluate, report",
+        description="Builds the tiny VLM and the suite's scripted-expert demonstrations, trains both policies with "
+        "lerobot-train (same data, seeds, steps), evaluates them closed-loop on the suite's held-out starts and "
+        "writes OUT/report/report.md with the per-task table (Wilson intervals, paired McNemar tests) and plots. "
         "Finished phases are reused; an interrupted training resumes from its last checkpoint.",
     )
     p.add_argument(
         "--preset",
         default="default",
-        help="default (Meta-World, about 15 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
-        "task), libero (LIBERO-Spatial, scripted demos, see README for its time), libero-stats, minimal (tests)",
+        help="default (metaworld:spatial, about 15 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
+        "task), libero (libero:libero_spatial, see README for its time), libero-stats, demo (the toy task, "
+        "minutes), minimal and libero-minimal (tests)",
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")
     p.add_argument("--steps", type=int, default=None, help="training steps per policy")
     p.add_argument("--episodes", type=int, default=None, help="scripted demonstrations per task")
     p.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes per task and policy")
-    p.add_argument(
-        "--suite", default=None, help="Meta-World suite or tasks (default: spatial); libero presets: a LIBERO suite"
-    )
-    p.add_argument("--libero-tasks", default=None, help="libero presets: comma-separated task indices (default: all)")
-    p.add_argument("--cameras", default=None, help="Meta-World: corner2 and/or topview (default: corner2)")
+    _suite_arguments(p, default=None)
     p.add_argument(
         "--registers",
         default=None,
@@ -216,53 +240,51 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "demo",
-        help="quick toy comparison: SmolVLA (K=0) vs RetoVLA (K=2) on a synthetic spatial task",
-        description="Builds the tiny VLM and a toy dataset, trains both policies with lerobot-train, evaluates "
-        "them closed-loop on held-out seeds and writes OUT/report.md. Finished phases are reused.",
+        help="quick toy comparison (= retovla run --preset demo --out runs/demo)",
+        description="The main job on the toy spatial task (target seen only in the image): tiny VLM, toy demos, "
+        "SmolVLA and RetoVLA trained with lerobot-train, closed-loop evaluation on held-out starts, "
+        "OUT/report/report.md.",
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--steps", type=int, default=2000, help="training steps per policy (default: 2000)")
-    p.add_argument("--episodes", type=int, default=40, help="scripted training episodes (default: 40)")
-    p.add_argument("--eval-episodes", type=int, default=40, help="held-out rollouts per policy (default: 40)")
-    p.add_argument("--seed", type=int, default=0, help="data seed (default: 0)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per policy (default: 2000)")
+    p.add_argument("--episodes", type=int, default=None, help="scripted training episodes (default: 40)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="held-out rollouts per policy (default: 40)")
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_demo)
 
-    suites = "suite name (spatial, spatial-96, spatial-mini) or comma-separated Meta-World v3 tasks"
     p = sub.add_parser(
         "generate",
-        help="record scripted-expert Meta-World demonstrations as a LeRobotDataset",
-        description="Roll out Meta-World's scripted experts from the training seeds (0, 1, ...), keep the "
-        "successful episodes and write them with LeRobot's dataset writer. observation.state is the hand "
-        "position and gripper only; object and goal positions are only in the images.",
+        help="record a suite's scripted-expert demonstrations as a LeRobotDataset",
+        description="Roll out the suite's scripted experts from its training seeds, keep the successful episodes "
+        "and write them with LeRobot's dataset writer. observation.state is the robot's proprioception only; object "
+        "and goal positions are only in the images.",
     )
     p.add_argument("--out", required=True, help="new dataset folder (must not exist)")
-    p.add_argument("--suite", default="spatial", help=f"{suites} (default: spatial)")
+    _suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="successful episodes per task (default: 10)")
-    p.add_argument("--cameras", default="corner2", help="one or two of corner2,topview (default: corner2)")
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels (default: 64)")
-    p.add_argument("--episode-length", type=int, default=200, help="step limit per episode (default: 200)")
     p.add_argument("--action-noise", type=float, default=0.1, help="std of noise on executed actions (default: 0.1)")
     p.set_defaults(func=_generate)
 
     p = sub.add_parser(
         "evaluate",
-        help="closed-loop success of a checkpoint (or the scripted expert) on held-out seeds",
-        description="Runs a LeRobot checkpoint folder on the suite through LeRobot's rollout loop, episode i "
-        "of each task from the held-out seed 1000000 + i, rendering as the dataset generator does (cameras "
-        "and size are read from the checkpoint). Writes per-episode JSON and prints a table.",
+        help="closed-loop success of a checkpoint (or a suite's scripted expert) on held-out starts",
+        description="Runs a LeRobot checkpoint folder on the suite through LeRobot's rollout loop, episode i of each "
+        "task from the suite's held-out start + i (Meta-World: env seed 1000000 + i; LIBERO: init state i), "
+        "rendering as the dataset generator does (cameras and size are read from the checkpoint). Writes "
+        "per-episode JSON (one record shape for every suite) and prints a table.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), or 'expert'")
-    p.add_argument("--suite", default="spatial", help=f"{suites} (default: spatial)")
+    _suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default: 10)")
+    p.add_argument("--start", type=int, default=None, help="first env seed / init state (default: held-out range)")
     p.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (replanning)")
-    p.add_argument("--episode-length", type=int, default=200, help="step limit per episode (default: 200)")
+    p.add_argument("--episode-length", type=int, default=None, help="step limit per episode (default: the suite's)")
+    p.add_argument("--image-size", type=int, default=None, help="image size (default: the checkpoint's; expert: 64)")
     p.add_argument("--batch-size", type=int, default=1, help="environments run side by side (default: 1)")
     p.add_argument("--videos", type=int, default=0, help="episodes per task to save as video (default: 0)")
     p.add_argument("--videos-dir", default=None, help="where videos go (default: next to --out)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--cameras", default="corner2", help="with 'expert': cameras to render (default: corner2)")
-    p.add_argument("--image-size", type=int, default=64, help="with 'expert': image size (default: 64)")
     p.add_argument("--out", default="eval.json", help="per-episode results JSON (default: eval.json)")
     p.add_argument(
         "--register-noise",
@@ -271,6 +293,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace R_scene by (1-s) R_scene + s N(matched mean, std) (the paper's noise test: 1.0; default 0)",
     )
     p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser(
+        "tables",
+        help="the paired comparison of two policies' evaluation files, in the paper's table format",
+        description="Pairs the episodes of a baseline's and a candidate's `retovla evaluate` files by (task, start) "
+        "(several files: one per suite or training seed; give the training seed as 'training_seed' in a file) and "
+        "prints per task each success rate with its 95% Wilson interval, the paired change and exact McNemar p, "
+        "and the MSR; suites add their own tables (LIBERO: the paper's overall and appendix tables).",
+    )
+    p.add_argument("--baseline", nargs="+", required=True, help="evaluation JSON file(s) of the baseline (SmolVLA)")
+    p.add_argument("--candidate", nargs="+", required=True, help="evaluation JSON file(s) of the candidate")
+    p.add_argument("--candidate-name", default="RetoVLA", help="the candidate's column name (default: RetoVLA)")
+    p.add_argument("--out", default=None, help="also write the tables to this markdown file")
+    p.set_defaults(func=_tables)
 
     p = sub.add_parser(
         "analyze",
@@ -292,10 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--rollouts",
         type=int,
         default=0,
-        help="also: N held-out Meta-World episodes per task: masses by outcome, noise in closed loop (default: 0)",
+        help="also: N held-out episodes per task of --suite: masses by outcome, noise in closed loop (default: 0)",
     )
-    p.add_argument("--suite", default="spatial", help="with --rollouts: suite or tasks (default: spatial)")
-    p.add_argument("--episode-length", type=int, default=150, help="with --rollouts: step limit (default: 150)")
+    p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {SUITE_HELP}")
+    p.add_argument("--episode-length", type=int, default=None, help="with --rollouts: step limit (the suite's)")
     p.set_defaults(func=_analyze)
 
     p = sub.add_parser(
@@ -312,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serving_parsers(sub)
 
-    from .cli_libero import add_libero_parser
+    from .suites.libero.cli import add_libero_parser
 
     add_libero_parser(sub)
     return parser

@@ -1,14 +1,12 @@
-"""The main job: SmolVLA (K=0) vs RetoVLA (K=2) on an offline benchmark, end to end.
+"""The main job: SmolVLA (K=0) vs RetoVLA (K>0) on any suite of the registry, end to end.
 
-Benchmarks: the Meta-World spatial suite (`benchmark="metaworld"`, the default preset) or
-LIBERO-Spatial with scripted demonstrations (`benchmark="libero"`, the `libero` preset), evaluated
-on LIBERO's fixed init states.
+The suite (`--suite metaworld:spatial`, `libero:libero_spatial`, `toy`; see `retovla.suites`) records
+the demonstrations and runs the evaluation; this module only orders the phases. Each phase is a folder
+under `out/` that is reused when it was finished with the same settings:
 
-Phases, each a folder under `out/` that is reused when it was finished with the same settings:
-
-  data/<key>/                 scripted-expert demonstrations (LeRobotDataset)    retovla_generation.json = done
+  data/<suite key>/           scripted-expert demonstrations (LeRobotDataset)    retovla_generation.json = done
   train/seed<s>/k<K>/         lerobot-train output (checkpoints every steps/4)   done.json = done
-  eval/seed<s>/k<K>.json      closed-loop episodes on the held-out seeds         the file = done
+  eval/seed<s>/k<K>.json      closed-loop episodes on the suite's held-out starts  the file = done
   report/                     report.md, plots, config.json, commands.txt        always rewritten
 
 An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own
@@ -17,34 +15,31 @@ An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeR
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from tqdm import tqdm
 
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
-from .sim.metaworld import EnvSettings, suite_tasks
+from .suites import DataBudget, EvalRun, Suite, get_suite
+from .suites.base import GENERATION_FILE
 from .training import TINY_POLICY_DEFAULTS, lerobot_train_command
 
 
 @dataclass
 class ExperimentSettings:
-    benchmark: str = "metaworld"  # or "libero"
-    suite: str = "spatial"  # Meta-World suite or tasks; for LIBERO a suite name (libero_spatial, ...)
-    libero_tasks: tuple[int, ...] | None = None  # LIBERO task indices (None: all 10)
-    fast_render: bool = True  # LIBERO: no multisampling/reflections, for demos and evaluation alike
-    cameras: tuple[str, ...] = ("corner2",)
+    suite: str = "metaworld:spatial"  # `<suite>[:<selection>]` of the registry (retovla.suites)
+    tasks: str | None = None  # a subset of the suite's tasks (LIBERO: task indices "0,3")
+    suite_options: dict = field(default_factory=dict)  # the suite's own settings (its Options dataclass)
     image_size: int = 64
     episodes_per_task: int = 10  # training demonstrations per task
-    episode_length: int = 150
     action_noise: float = 0.1
     steps: int = 2000
     batch_size: int = 16
@@ -52,7 +47,7 @@ class ExperimentSettings:
     chunk_size: int = 10
     n_action_steps: int = 5
     eval_episodes: int = 10  # held-out episodes per task
-    eval_episode_length: int | None = None  # None: episode_length
+    eval_episode_length: int | None = None  # None: the suite's own
     seeds: tuple[int, ...] = (0,)
     registers: tuple[int, ...] = (0, 2)
     register_layers: str = "last"
@@ -61,19 +56,25 @@ class ExperimentSettings:
     num_workers: int = 0
     policy_extra: dict = field(default_factory=dict)
 
-    def env(self) -> EnvSettings:
-        return EnvSettings(cameras=tuple(self.cameras), image_size=self.image_size, episode_length=self.episode_length)
+    def make_suite(self) -> Suite:
+        return get_suite(self.suite, self.suite_options, self.tasks)
+
+    def data(self) -> DataBudget:
+        return DataBudget(self.episodes_per_task, self.image_size, self.action_noise)
+
+    def eval_run(self, progress: str | None = None) -> EvalRun:
+        return EvalRun(self.eval_episodes, episode_length=self.eval_episode_length, progress=progress)
 
 
 #: Named budgets. "default" fits 20 minutes on 2 CPU cores; "stats" is the statistically meaningful
-#: run (3 training seeds, 50 held-out episodes per task); "minimal" is for tests.
+#: run (3 training seeds, 50 held-out episodes per task); "demo" the toy task in minutes; "minimal"
+#: and "libero-minimal" are for tests.
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000},
     # LIBERO-Spatial, all 10 tasks: 10 scripted demos per task at 64 px, evaluation on init states 0-1
     "libero": {
-        "benchmark": "libero",
-        "suite": "libero_spatial",
+        "suite": "libero:libero_spatial",
         "episodes_per_task": 10,
         "action_noise": 0.0,
         "steps": 2000,
@@ -81,8 +82,7 @@ PRESETS: dict[str, dict] = {
         "eval_episode_length": 280,
     },
     "libero-stats": {
-        "benchmark": "libero",
-        "suite": "libero_spatial",
+        "suite": "libero:libero_spatial",
         "episodes_per_task": 20,
         "action_noise": 0.0,
         "steps": 6000,
@@ -91,9 +91,8 @@ PRESETS: dict[str, dict] = {
         "seeds": (0, 1, 2),
     },
     "libero-minimal": {
-        "benchmark": "libero",
-        "suite": "libero_spatial",
-        "libero_tasks": (0,),
+        "suite": "libero:libero_spatial",
+        "tasks": "0",
         "episodes_per_task": 1,
         "action_noise": 0.0,
         "steps": 2,
@@ -103,10 +102,20 @@ PRESETS: dict[str, dict] = {
         "chunk_size": 4,
         "n_action_steps": 4,
     },
+    # the toy spatial task (target seen only in the image): SmolVLA vs RetoVLA in minutes
+    "demo": {
+        "suite": "toy",
+        "episodes_per_task": 40,
+        "action_noise": 0.05,
+        "eval_episodes": 40,
+        "chunk_size": 4,
+        "n_action_steps": 4,
+        "policy_extra": {"num_steps": 10},
+    },
     "minimal": {
-        "suite": "button-press-topdown-v3",
+        "suite": "metaworld:button-press-topdown-v3",
+        "suite_options": {"episode_length": 100},
         "episodes_per_task": 1,
-        "episode_length": 100,
         "steps": 4,
         "batch_size": 2,
         "eval_episodes": 2,
@@ -121,59 +130,17 @@ def preset(name: str, **overrides) -> ExperimentSettings:
     if name not in PRESETS:
         raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(PRESETS)}.")
     s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
-    if s.benchmark not in ("metaworld", "libero"):
-        raise ValueError(f"Unknown benchmark {s.benchmark!r}; choose metaworld or libero.")
+    s.make_suite()  # an unknown suite, task or option fails here, before anything runs
     return s
 
 
-def task_names(s: ExperimentSettings) -> list[str]:
-    """The report's task names: Meta-World task names, or `<libero suite>/<task index>`."""
-    if s.benchmark == "libero":
-        from .sim.libero import check_suite
-
-        check_suite(s.suite)
-        return [f"{s.suite}/{t}" for t in (s.libero_tasks if s.libero_tasks is not None else range(10))]
-    return list(suite_tasks(s.suite))
-
-
-def _key(payload: dict) -> str:
-    return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
-
 # ------------------------------------------------------------------------------------------- phases
-def build_data(s: ExperimentSettings, out: Path, fresh: bool = False) -> Path:
-    if s.benchmark == "libero":
-        return _build_libero_data(s, out, fresh)
-    from .sim.demos import META_FILE, generate_dataset
-
-    spec = {
-        k: getattr(s, k)
-        for k in ("suite", "cameras", "image_size", "episodes_per_task", "episode_length", "action_noise")
-    }
-    root = out / "data" / f"mw_{_key(spec)}"
-    if (root / META_FILE).is_file() and not fresh:
+def build_data(s: ExperimentSettings, suite: Suite, out: Path, fresh: bool = False) -> Path:
+    root = out / "data" / suite.data_key(s.data())
+    if (root / GENERATION_FILE).is_file() and not fresh:
         return root
     shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
-    generate_dataset(root, suite_tasks(s.suite), s.episodes_per_task, s.env(), s.action_noise)
-    return root
-
-
-def _build_libero_data(s: ExperimentSettings, out: Path, fresh: bool) -> Path:
-    from .sim.libero_demos import META_FILE, LiberoDemoSettings, generate_libero_dataset
-
-    settings = LiberoDemoSettings(
-        suite=s.suite,
-        task_ids=None if s.libero_tasks is None else list(s.libero_tasks),
-        episodes=s.episodes_per_task,
-        image_size=s.image_size,
-        fast_render=s.fast_render,
-        action_noise=s.action_noise,
-    )
-    root = out / "data" / f"libero_{_key(asdict(settings))}"
-    if (root / META_FILE).is_file() and not fresh:
-        return root
-    shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
-    generate_libero_dataset(root, settings)
+    suite.build_data(root, s.data())
     return root
 
 
@@ -219,14 +186,16 @@ def _follow(proc: subprocess.Popen, log: Path, total: int, log_freq: int, desc: 
     return proc.returncode
 
 
-def train(s: ExperimentSettings, data: Path, vlm: Path, seed: int, k: int, out: Path, fresh: bool = False) -> dict:
+def train(
+    s: ExperimentSettings, suite: Suite, data: Path, vlm: Path, seed: int, k: int, out: Path, fresh: bool = False
+) -> dict:
     run = out / "train" / f"seed{seed}" / f"k{k}"
     log_freq = max(1, min(50, s.steps // 20))
     args = lerobot_train_command(
         data,
         run / "lerobot",
         policy_fields(s, vlm, k),
-        repo_id=f"local/retovla_{s.benchmark}",
+        repo_id=f"local/retovla_{suite.name}",
         steps=s.steps,
         batch_size=s.batch_size,
         seed=1000 + seed,
@@ -278,43 +247,22 @@ def _env() -> dict:
     return {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
 
 
-def evaluate_run(s: ExperimentSettings, record: dict, seed: int, k: int, out: Path, fresh: bool = False) -> dict:
-    from .evaluation import evaluate, load_checkpoint, settings_for_policy
+def evaluate_run(
+    s: ExperimentSettings, suite: Suite, record: dict, seed: int, k: int, out: Path, fresh: bool = False
+) -> dict:
+    from .evaluation import load_checkpoint, save_results
 
     path = out / "eval" / f"seed{seed}" / f"k{k}.json"
     spec = {"checkpoint": record["checkpoint"], "trained": record["command"], "episodes": s.eval_episodes}
-    horizon = s.eval_episode_length or s.episode_length
-    spec.update(n_action_steps=s.n_action_steps, episode_length=horizon)
+    spec.update(n_action_steps=s.n_action_steps, episode_length=s.eval_episode_length, suite=suite.spec)
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if cached.get("spec") == spec:
             return cached
     policy, pre, post = load_checkpoint(record["checkpoint"], s.n_action_steps, s.device)
-    if s.benchmark == "libero":
-        results = _evaluate_libero(s, policy, pre, post, horizon)
-    else:
-        env = settings_for_policy(policy, horizon)
-        results = evaluate(
-            policy, pre, post, suite_tasks(s.suite), s.eval_episodes, env, progress=f"eval seed {seed} K={k}"
-        )
+    results = suite.evaluate(policy, pre, post, s.eval_run(progress=f"eval seed {seed} K={k}"))
     results["spec"] = spec
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(results, indent=2))
-    return results
-
-
-def _evaluate_libero(s: ExperimentSettings, policy, pre, post, horizon: int) -> dict:
-    """LIBERO results, with records also in the report's shape (task name, `seed` = init state)."""
-    from .libero_eval import evaluate_libero
-
-    tasks = None if s.libero_tasks is None else list(s.libero_tasks)
-    results = evaluate_libero(
-        policy, pre, post, s.suite, tasks, s.eval_episodes, fast_render=s.fast_render, episode_length=horizon
-    )
-    results["libero_tasks"] = results["tasks"]
-    for ep in results["episodes"]:
-        ep["task"], ep["seed"] = f"{ep['suite']}/{ep['task_id']}", ep["init_state"]
-    results["tasks"] = {f"{s.suite}/{t}": v for t, v in results["libero_tasks"].items()}
+    save_results(results, path)
     return results
 
 
@@ -325,13 +273,14 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    suite = s.make_suite()
     vlm = ensure_tiny_vlm("tiny")
-    data = build_data(s, out, fresh)
+    data = build_data(s, suite, out, fresh)
     runs = []
     for seed in s.seeds:
         for k in s.registers:
-            record = train(s, data, vlm, seed, k, out, fresh)
-            results = evaluate_run(s, record, seed, k, out, fresh)
+            record = train(s, suite, data, vlm, seed, k, out, fresh)
+            results = evaluate_run(s, suite, record, seed, k, out, fresh)
             runs.append({"seed": seed, "k": k, "train": record, "eval": results})
     wall = time.perf_counter() - started
-    return write_report(s, runs, out / "report", wall_s=wall, command=command, data=data)
+    return write_report(s, suite, runs, out / "report", wall_s=wall, command=command, data=data)

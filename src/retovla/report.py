@@ -11,7 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .stats import mcnemar_exact, wilson_interval
+from .compare import compare as paired_comparison
+from .compare import outcomes
+from .evaluation import summarize_tasks
 
 NAMES = {0: "SmolVLA"}
 ALPHA = 0.05
@@ -55,44 +57,51 @@ def checkpoint_gates(record: dict) -> dict[int, float]:
 
 # ------------------------------------------------------------------------------------------ table
 def compare(runs: list[dict], tasks: list[str], base_k: int, k: int) -> dict:
-    """Per-task and overall success of K=base_k vs K=k, pooled over seeds, paired by (seed, task, eval seed)."""
+    """Per-task and overall success of K=base_k vs K=k, pooled over seeds, paired by (seed, task, start);
+    with each training seed's mean success over tasks."""
 
-    def outcomes(kk, task=None):
-        out = {}
-        for run in runs:
-            if run["k"] != kk:
-                continue
-            for ep in run["eval"]["episodes"]:
-                if task is None or ep["task"] == task:
-                    out[(run["seed"], ep["task"], ep["seed"])] = ep["success"]
-        return out
+    def results(kk: int) -> list[dict]:
+        return [{**run["eval"], "training_seed": run["seed"]} for run in runs if run["k"] == kk]
 
-    rows = {}
-    for task in [*tasks, None]:
-        a, b = outcomes(base_k, task), outcomes(k, task)
-        keys = sorted(set(a) & set(b))
-        first, second = [a[x] for x in keys], [b[x] for x in keys]
-        row = {"n": len(keys), "base": sum(first), "new": sum(second)}
-        row["base_rate"], row["new_rate"] = row["base"] / max(1, row["n"]), row["new"] / max(1, row["n"])
-        row["base_ci"], row["new_ci"] = wilson_interval(row["base"], row["n"]), wilson_interval(row["new"], row["n"])
-        row["mcnemar"] = mcnemar_exact(first, second)
-        rows[task or "overall"] = row
+    cmp = paired_comparison(outcomes(results(base_k)), outcomes(results(k)), tasks)
     per_seed = {}
     for seed in sorted({r["seed"] for r in runs}):
         rates = {}
         for kk in (base_k, k):
             run = next(r for r in runs if r["seed"] == seed and r["k"] == kk)
-            rates[kk] = float(np.mean([t["rate"] for t in run["eval"]["tasks"].values()]))
+            per_task = summarize_tasks(run["eval"]["episodes"], tasks)
+            rates[kk] = float(np.mean([t["rate"] for t in per_task.values()]))
         per_seed[seed] = rates
-    return {"rows": rows, "per_seed": per_seed}
+    return {**cmp, "per_seed": per_seed}
 
 
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}%"
 
 
-def table_markdown(cmp: dict, tasks: list[str], k: int) -> list[str]:
-    name = policy_name(k)
+def comparison_tables(baseline: list[dict], candidate: list[dict], name: str = "RetoVLA") -> str:
+    """The paired comparison of two sides' evaluation results (files of `retovla evaluate`), per suite: the
+    report's table, then the suite's own tables."""
+    from .suites import get_suite
+
+    specs = list(dict.fromkeys(r.get("suite", "") for r in baseline))
+    if not specs or "" in specs:
+        raise ValueError("the baseline's evaluation files name no suite; rerun them with `retovla evaluate`.")
+    parts = []
+    for spec in specs:
+        base = [r for r in baseline if r.get("suite") == spec]
+        cand = [r for r in candidate if r.get("suite") == spec]
+        if not cand:
+            raise ValueError(f"the candidate has no evaluation of {spec}; the two sides share no suite.")
+        tasks = list(dict.fromkeys(e["task"] for r in base for e in r["episodes"]))
+        cmp = paired_comparison(outcomes(base), outcomes(cand), tasks)
+        parts += [f"## {spec}", "", *table_markdown(cmp, tasks, name), ""]
+        parts += get_suite(spec).extra_tables(base, cand)
+    return "\n".join(parts) + "\n"
+
+
+def table_markdown(cmp: dict, tasks: list[str], k: int | str) -> list[str]:
+    name = policy_name(k) if isinstance(k, int) else k
     lines = [
         f"| Task | SmolVLA (SR) [95% CI] | {name} (SR) [95% CI] | Change (Δ) | McNemar p |",
         "|---|---|---|---|---|",
@@ -249,45 +258,27 @@ accelerate's multi-GPU launch); the LIBERO recipe with the paper-format tables i
 """
 
 
-def _setup_lines(s, tasks: list[str]) -> list[str]:
-    if s.benchmark == "libero":
-        return [
-            f"# SmolVLA vs RetoVLA on {s.suite} (scripted demonstrations, offline)",
-            "",
-            f"Tasks {', '.join(tasks)}; LeRobot's LIBERO layout (agentview + wrist camera) at {s.image_size} px"
-            f"{', fast rendering' if s.fast_render else ''}; {s.episodes_per_task} scripted demonstrations per task "
-            f"(LIBERO's random placement, training seeds); {s.steps} training steps, batch {s.batch_size}; "
-            f"{s.eval_episodes} episodes per task on LIBERO's fixed init states 0..{s.eval_episodes - 1} "
-            f"(shared by both policies, never seen in training); training seed(s) {', '.join(map(str, s.seeds))}; "
-            f"chunk {s.chunk_size}, replanning every {s.n_action_steps} actions.",
-        ]
+def _setup_lines(s, suite) -> list[str]:
+    title, data, evaluation = suite.describe(s.data(), s.eval_run())
     return [
-        "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
+        f"# {title}",
         "",
-        f"Suite `{s.suite}` ({', '.join(tasks)}); cameras {', '.join(s.cameras)} at {s.image_size} px; "
-        f"{s.episodes_per_task} scripted demonstrations per task; {s.steps} training steps, batch {s.batch_size}; "
-        f"{s.eval_episodes} held-out episodes per task (seeds 1,000,000 + i, shared by both policies); "
-        f"training seed(s) {', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every "
-        f"{s.n_action_steps} actions.",
+        f"{data}; {s.steps} training steps, batch {s.batch_size}; {evaluation}; training seed(s) "
+        f"{', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every {s.n_action_steps} actions.",
     ]
 
 
-def _libero_tables(runs: list[dict], base_k: int, k: int) -> list[str]:
-    """The paper's appendix-format tables (per task index, MSR, change in %p) for one K."""
-    from .libero_tables import tables_markdown
-
-    # several training seeds: episodes pair within a seed (the tables key on training_seed too)
+def _suite_tables(suite, runs: list[dict], base_k: int, k: int) -> list[str]:
+    """The tables the suite adds (LIBERO: the paper's appendix format); episodes pair within a training seed."""
     base = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == base_k]
     cand = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == k]
-    table = tables_markdown(base, cand, "SmolVLA", policy_name(k))
-    return ["### In the paper's format (LIBERO appendix tables)", "", table]
+    lines = suite.extra_tables(base, cand)
+    return ["", *lines] if lines else []
 
 
-def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
-    from .experiment import task_names
-
+def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
-    tasks = task_names(s)
+    tasks = suite.tasks()
     base_k, others = 0, [k for k in s.registers if k != 0]
     generation = data / "retovla_generation.json"
     phase_s = {
@@ -296,7 +287,7 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
         "eval": sum(r["eval"]["seconds"] for r in runs),
     }
     lines = [
-        *_setup_lines(s, tasks),
+        *_setup_lines(s, suite),
         f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Time of the phases when they "
         f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min, evaluation "
         f"{phase_s['eval'] / 60:.1f} min (total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
@@ -332,8 +323,7 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
                 f"Over {len(base)} training seeds, mean success over tasks: SmolVLA {spread[0]}, "
                 f"{policy_name(k)} {spread[1]} (std over seeds)."
             )
-        if s.benchmark == "libero":
-            lines += ["", *_libero_tables(runs, base_k, k)]
+        lines += _suite_tables(suite, runs, base_k, k)
         plot_success(cmp, tasks, k, folder / f"success_k{k}.png")
         lines += ["", f"![success per task](success_k{k}.png)", ""]
     if len(others) > 1:
@@ -357,7 +347,7 @@ def write_report(s, runs: list[dict], folder: Path, wall_s: float, command: str,
     lines.append(
         PAPER_SCALE.format(
             episodes=n_demo,
-            benchmark="LIBERO" if s.benchmark == "libero" else "Meta-World",
+            benchmark=suite.title,
             size=s.image_size,
             steps=s.steps,
             batch=s.batch_size,

@@ -250,15 +250,15 @@ def analyze_checkpoint(
     out: str | Path | None = None,
     baseline: str | Path | None = None,
     rollouts: int = 0,
-    suite: str = "spatial",
-    episode_length: int = 150,
+    suite: str = "metaworld:spatial",
+    episode_length: int | None = None,
 ) -> tuple[dict, dict]:
     """All analyses of `checkpoint` (and against `baseline`); returns (result, images for the maps).
 
-    With `out` (a folder): analysis.json, the plots and report.md are written there.
+    With `out` (a folder): analysis.json, the plots and report.md are written there. Rollouts run on
+    `suite` (any suite of the registry, e.g. `libero:libero_spatial`) at its held-out starts.
     """
-    from ..evaluation import settings_for_policy
-    from ..sim.metaworld import suite_tasks
+    from ..suites import EvalRun, get_suite
 
     policy, pre, post = load_for_analysis(checkpoint)
     raw = dataset_frames(dataset_root, frames)
@@ -279,17 +279,16 @@ def analyze_checkpoint(
         }
         result["comparison"] = compare_with_baseline(result, base_result, raw["episode_index"])
     if rollouts:
-        settings = settings_for_policy(policy, episode_length)
-        tasks = tuple(suite_tasks(suite))
-        result["rollouts"] = rollout_masses(policy, pre, post, tasks, rollouts, settings)
+        bench, run = get_suite(suite), EvalRun(episodes=rollouts, episode_length=episode_length)
+        result["rollouts"] = rollout_masses(policy, pre, post, bench, run)
         if base is not None:
-            base_rollouts = rollout_masses(base, base_pre, base_post, tasks, rollouts, settings)
+            base_rollouts = rollout_masses(base, base_pre, base_post, bench, run)
             result["rollouts"]["baseline_episodes"] = base_rollouts["episodes"]
             result["rollouts"]["paired_delta_M_img"] = paired_episode_delta(
                 base_rollouts["episodes"], result["rollouts"]["episodes"]
             )
         if policy.model.register_injection is not None:
-            result["noise_rollouts"] = noise_success(policy, pre, post, tasks, rollouts, settings, result["rollouts"])
+            result["noise_rollouts"] = noise_success(policy, pre, post, bench, run, result["rollouts"])
     if out is not None:
         from .plots import plot_analysis
         from .report import write_analysis_report
@@ -301,12 +300,10 @@ def analyze_checkpoint(
     return result, images
 
 
-def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, settings) -> dict:
+def rollout_masses(policy, preprocessor, postprocessor, suite, run) -> dict:
     """M_reg / M_img / M_rest / M_img_renorm per closed-loop episode (held-out seeds), and their mean ± std by
     outcome (Fig. 4a-b)."""
     import numpy as np
-
-    from ..evaluation import evaluate
 
     starts: list[int] = []
     reset = policy.reset
@@ -318,7 +315,7 @@ def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, se
     with capture_cross_attention(policy) as records:
         policy.reset = marked_reset
         try:
-            results = evaluate(policy, preprocessor, postprocessor, tuple(tasks), episodes, settings)
+            results = suite.evaluate(policy, preprocessor, postprocessor, run)
         finally:
             del policy.reset  # back to the class's method
     if len(starts) != len(results["episodes"]):
@@ -341,18 +338,18 @@ def rollout_masses(policy, preprocessor, postprocessor, tasks, episodes: int, se
 
 
 def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict]) -> list[dict]:
-    """Delta M_img and Delta M_img_renorm per held-out episode, paired by (task, seed): both policies start
+    """Delta M_img and Delta M_img_renorm per held-out episode, paired by (task, start): both policies start
     from the same scene, though their trajectories (and so their later observations) then differ."""
-    base = {(e["task"], e["seed"]): e for e in baseline_episodes}
+    base = {(e["task"], e["start"]): e for e in baseline_episodes}
     paired = []
     for e in reto_episodes:
-        b = base.get((e["task"], e["seed"]))
+        b = base.get((e["task"], e["start"]))
         if b is not None:
             renorm = b["M_img_renorm"] - e["M_img_renorm"]
             paired.append(
                 {
                     "task": e["task"],
-                    "seed": e["seed"],
+                    "start": e["start"],
                     "delta_M_img": b["M_img"] - e["M_img"],
                     "delta_M_img_renorm": renorm,
                 }
@@ -360,16 +357,15 @@ def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict
     return paired
 
 
-def noise_success(policy, preprocessor, postprocessor, tasks, episodes: int, settings, clean: dict) -> dict:
+def noise_success(policy, preprocessor, postprocessor, suite, run, clean: dict) -> dict:
     """Closed-loop success with R_scene replaced by matched Gaussian noise vs without, on the same
     held-out seeds: Wilson intervals, the paired difference interval and McNemar's exact test."""
-    from ..evaluation import evaluate
     from ..stats import mcnemar_exact, paired_difference_interval, wilson_interval
 
     with register_noise(policy, scale=1.0):
-        noisy = evaluate(policy, preprocessor, postprocessor, tuple(tasks), episodes, settings)
-    by_seed = {(e["task"], e["seed"]): e["success"] for e in noisy["episodes"]}
-    pairs = [(e["success"], by_seed[(e["task"], e["seed"])]) for e in clean["episodes"]]
+        noisy = suite.evaluate(policy, preprocessor, postprocessor, run)
+    by_start = {(e["task"], e["start"]): e["success"] for e in noisy["episodes"]}
+    pairs = [(e["success"], by_start[(e["task"], e["start"])]) for e in clean["episodes"]]
     first, second = [a for a, _ in pairs], [b for _, b in pairs]
     n = len(pairs)
     return {

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .libero import TRAIN_SEED_BASE, make_env, max_steps, task_suite
-from .libero_expert import PickPlaceExpert, UnsupportedTaskError
+from .env import TRAIN_SEED_BASE, make_env, max_steps, task_suite
+from .expert import PickPlaceExpert, UnsupportedTaskError
 
 FPS = 20  # LIBERO's control frequency (LeRobot's LiberoEnv config)
 META_FILE = "retovla_generation.json"

@@ -18,14 +18,11 @@ this command adds the per-episode records and the protocol the tables need.
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import torch
 
-from .sim.libero import check_suite, make_env, max_steps, task_suite
-from .stats import wilson_interval
+from .env import check_suite, make_env, max_steps, task_suite
 
 EVAL_SEED = 1_000_000
 
@@ -55,8 +52,10 @@ def evaluate_libero(
     batch_size: int = 1,
     seed: int = EVAL_SEED,
     progress: bool = True,
+    first_init_state: int = 0,
 ) -> dict:
-    """Evaluate on `episodes` init states (0..episodes-1) of each task; return per-episode records + protocol."""
+    """Evaluate on `episodes` init states (first_init_state, first_init_state + 1, ...) of each task; return
+    per-episode records + protocol."""
     from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
     from lerobot.scripts.lerobot_eval import eval_policy
     from tqdm import tqdm
@@ -67,8 +66,11 @@ def evaluate_libero(
     bad = [t for t in task_ids if not 0 <= t < n_tasks]
     if bad:
         raise ValueError(f"task ids {bad} are not in {suite} (0..{n_tasks - 1}).")
-    if not 1 <= episodes <= 50:
-        raise ValueError(f"LIBERO has 50 init states per task; episodes must be 1..50, got {episodes}.")
+    if not (episodes >= 1 and first_init_state >= 0 and first_init_state + episodes <= 50):
+        raise ValueError(
+            f"LIBERO has 50 init states per task; init states {first_init_state}..{first_init_state + episodes - 1} "
+            "do not fit (episodes must be 1..50 from state 0)."
+        )
     if episodes % batch_size:
         raise ValueError(f"episodes ({episodes}) must be a multiple of batch_size ({batch_size}).")
     image_size = image_size or image_size_for_policy(policy)
@@ -76,7 +78,7 @@ def evaluate_libero(
     env_pre, env_post = LiberoEnvConfig(task=suite).get_env_processors()
     records, languages, started = [], {}, time.perf_counter()
     for task_id in tqdm(task_ids, desc=f"{suite} tasks", unit="task", disable=not progress):
-        vec = _vector_env(suite, task_id, batch_size, image_size, fast_render, episode_length)
+        vec = _vector_env(suite, task_id, batch_size, image_size, fast_render, episode_length, first_init_state)
         languages[task_id] = vec.envs[0].unwrapped.task_description
         torch.manual_seed(seed)
         with torch.no_grad():
@@ -96,15 +98,14 @@ def evaluate_libero(
             batch, env = divmod(int(ep["episode_ix"]), batch_size)  # eval_policy's order: batch by batch
             state = used[env][batch]  # the init state this episode really started from
             records.append({"suite": suite, "task_id": task_id, "init_state": state, "success": bool(ep["success"])})
-    seconds = time.perf_counter() - started
+    seconds, last = time.perf_counter() - started, first_init_state + episodes - 1
     return {
         "suite": suite,
         "episodes": records,
         "languages": {str(k): v for k, v in languages.items()},
-        "tasks": summarize(records),
         "protocol": {
             "episodes_per_task": episodes,
-            "init_states": f"LIBERO's fixed init states 0..{episodes - 1} of each task",
+            "init_states": f"LIBERO's fixed init states {first_init_state}..{last} of each task",
             "n_action_steps": int(policy.config.n_action_steps),
             "chunk_size": int(policy.config.chunk_size),
             "episode_length": episode_length,
@@ -117,8 +118,11 @@ def evaluate_libero(
     }
 
 
-def _vector_env(suite: str, task_id: int, batch_size: int, image_size: int, fast_render: bool, episode_length: int):
-    """`batch_size` envs of one task; env j starts from init states j, j + batch_size, ... (LeRobot's stride).
+def _vector_env(
+    suite: str, task_id: int, batch_size: int, image_size: int, fast_render: bool, episode_length: int, first: int = 0
+):
+    """`batch_size` envs of one task; env j starts from init states first + j, first + j + batch_size, ...
+    (LeRobot's stride).
 
     Each env is wrapped in LeRobot's `FreezeAfterEpisodeEnd` (lerobot.envs.utils): a finished sub-env is
     neither stepped nor auto-reset until the next rollout (Gymnasium's auto-reset would use up an init state).
@@ -127,31 +131,8 @@ def _vector_env(suite: str, task_id: int, batch_size: int, image_size: int, fast
     from lerobot.envs.utils import FreezeAfterEpisodeEnd
 
     def factory(i: int):
-        env = make_env(suite, task_id, image_size, True, i, fast_render, episode_length, n_envs=batch_size)
+        env = make_env(suite, task_id, image_size, True, first + i, fast_render, episode_length, n_envs=batch_size)
         return FreezeAfterEpisodeEnd(env)
 
     factories = [lambda i=i: factory(i) for i in range(batch_size)]
     return gym.vector.SyncVectorEnv(factories, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
-
-
-def summarize(records: list[dict]) -> dict[str, dict]:
-    """Per task id: successes, episodes, rate and 95% Wilson interval."""
-    out = {}
-    for task_id in sorted({r["task_id"] for r in records}):
-        wins = [r["success"] for r in records if r["task_id"] == task_id]
-        out[str(task_id)] = {
-            "successes": sum(wins),
-            "episodes": len(wins),
-            "rate": sum(wins) / len(wins),
-            "ci95": list(wilson_interval(sum(wins), len(wins))),
-        }
-    return out
-
-
-def save(results: dict, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(path)
-    return path

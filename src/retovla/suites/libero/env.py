@@ -18,12 +18,9 @@ multisampling and reflections: about 2.4x faster on this CPU (0.19 -> 0.08 s per
 
 from __future__ import annotations
 
-from .libero_setup import configure
+import functools
 
-configure()  # before hf-libero is imported: offline assets, this install's config.yaml
-
-import mujoco  # noqa: E402
-from lerobot.envs.libero import TASK_SUITE_MAX_STEPS, LiberoEnv, _get_suite  # noqa: E402
+from .setup import configure
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 TRAIN_SEED_BASE = 0
@@ -38,9 +35,18 @@ def check_suite(name: str) -> str:
     return name
 
 
+def _lerobot_libero():
+    """LeRobot's LIBERO module, imported after `configure()` (offline assets, this install's config.yaml):
+    hf-libero reads its config when first imported, so nothing here imports it at module level."""
+    configure()
+    import lerobot.envs.libero
+
+    return lerobot.envs.libero
+
+
 def task_suite(name: str):
     """hf-libero's task suite object (10 tasks with `.language`, `.name`, `.bddl_file`)."""
-    return _get_suite(check_suite(name))
+    return _lerobot_libero()._get_suite(check_suite(name))
 
 
 def task_languages(suite: str) -> list[str]:
@@ -49,10 +55,16 @@ def task_languages(suite: str) -> list[str]:
 
 
 def max_steps(suite: str) -> int:
-    return TASK_SUITE_MAX_STEPS[check_suite(suite)]
+    return _lerobot_libero().TASK_SUITE_MAX_STEPS[check_suite(suite)]
 
 
-class FastLiberoEnv(LiberoEnv):
+@functools.cache
+def fast_env_class() -> type:
+    """`FastLiberoEnv`, LeRobot's `LiberoEnv` subclassed once it can be imported (see `_lerobot_libero`)."""
+    return type("FastLiberoEnv", (_FastRendering, _lerobot_libero().LiberoEnv), {})
+
+
+class _FastRendering:
     """LeRobot's `LiberoEnv`, optionally rendering without multisampling and reflections.
 
     Reset rebuilds robosuite's model and renderer, so the settings are applied again after every reset.
@@ -89,6 +101,8 @@ class FastLiberoEnv(LiberoEnv):
         return observation, info
 
     def _apply_fast_render(self) -> None:
+        import mujoco
+
         sim = self._env.sim
         context = sim._render_context_offscreen
         if context is None:
@@ -116,13 +130,13 @@ def make_env(
     fast_render: bool = False,
     episode_length: int | None = None,
     n_envs: int = 1,
-) -> FastLiberoEnv:
+):
     """One LIBERO task env with LeRobot's observation layout (two cameras, `pixels_agent_pos`).
 
     With `init_states`, its first reset takes init state `episode_index` and every later reset the one
     `n_envs` further on (LeRobot's stride), so `n_envs` envs of a vector env with episode indices
     0..n_envs-1 cover the init states 0, 1, 2, ... once each."""
-    return FastLiberoEnv(
+    return fast_env_class()(
         task_suite(suite),
         task_id,
         suite,

@@ -12,10 +12,9 @@ Seeds: training episode i of a task starts from seed `TRAIN_SEED_BASE + i`, eval
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 from gymnasium import spaces
@@ -48,12 +47,11 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 def suite_tasks(name_or_tasks: str) -> tuple[str, ...]:
     """A suite name, or a comma-separated list of Meta-World v3 task names."""
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
-
+    descriptions = _lerobot_metaworld().TASK_DESCRIPTIONS
     if name_or_tasks in SUITES:
         return SUITES[name_or_tasks]
     tasks = tuple(t.strip() for t in name_or_tasks.split(",") if t.strip())
-    unknown = [t for t in tasks if t not in TASK_DESCRIPTIONS]
+    unknown = [t for t in tasks if t not in descriptions]
     if not tasks or unknown:
         raise ValueError(
             f"Unknown Meta-World task(s) {unknown or [name_or_tasks]}: give a suite ({', '.join(SUITES)}) "
@@ -79,13 +77,23 @@ class EnvSettings:
     fast_render: bool = True  # shadows and multisampling off (about 6x faster, same scene)
 
 
-def _lerobot_env_cls():
-    from lerobot.envs.metaworld import MetaworldEnv
+@functools.cache
+def fast_env_class() -> type:
+    """`FastMetaworldEnv`: LeRobot's `MetaworldEnv` with `_FastRendering` mixed in. Made on first use, after
+    MUJOCO_GL defaults to headless EGL (it must be set before MuJoCo is first imported; importing this
+    module sets nothing)."""
+    return type("FastMetaworldEnv", (_FastRendering, _lerobot_metaworld().MetaworldEnv), {})
 
-    return MetaworldEnv
+
+def _lerobot_metaworld():
+    """LeRobot's Meta-World module; MuJoCo renders headless through EGL unless MUJOCO_GL says otherwise."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import lerobot.envs.metaworld
+
+    return lerobot.envs.metaworld
 
 
-class FastMetaworldEnv(_lerobot_env_cls()):
+class _FastRendering:
     """LeRobot's `MetaworldEnv` at a chosen size, from one or two cameras, rendering fast."""
 
     def __init__(
@@ -152,8 +160,9 @@ class FastMetaworldEnv(_lerobot_env_cls()):
         return np.clip(self.expert_policy.get_action(self.last_raw_obs), -1.0, 1.0).astype(np.float32)
 
 
-def make_env(task: str, settings: EnvSettings) -> FastMetaworldEnv:
-    return FastMetaworldEnv(
+def make_env(task: str, settings: EnvSettings):
+    """A `FastMetaworldEnv` of `task` rendering as `settings` say."""
+    return fast_env_class()(
         task,
         cameras=tuple(settings.cameras),
         image_size=settings.image_size,

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metaworld import EVAL_SEED_BASE, TRAIN_SEED_BASE, EnvSettings, camera_keys, make_env
+from .env import EVAL_SEED_BASE, TRAIN_SEED_BASE, EnvSettings, camera_keys, make_env
 
 FPS = 80  # LeRobot's Meta-World env config
 META_FILE = "retovla_generation.json"

@@ -1,0 +1,41 @@
+"""The suite registry: one spelling of a benchmark for every command, `<suite>[:<selection>]`.
+
+    metaworld:spatial            Meta-World's spatial suite (or metaworld:push-v3,reach-v3)
+    libero:libero_spatial        a LIBERO suite (with --tasks 0,3 for some of its tasks)
+    toy                          the toy spatial task
+
+A new benchmark is one folder here with a `Suite` subclass, and one line in `SUITES`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+from .base import DataBudget, EvalRun, Suite, episode
+
+#: name -> "module:class" (imported on use, so that importing the registry loads no simulator)
+SUITES: dict[str, str] = {
+    "metaworld": "retovla.suites.metaworld:MetaWorldSuite",
+    "libero": "retovla.suites.libero:LiberoSuite",
+    "toy": "retovla.suites.toy:ToySuite",
+}
+
+
+def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) -> Suite:
+    """The suite named by `spec` (`name[:selection]`), with its own `options` and a `tasks` filter."""
+    name, _, selection = spec.partition(":")
+    if name not in SUITES:
+        raise ValueError(
+            f"Unknown suite {name!r} in {spec!r}: choose one of {', '.join(SUITES)} (e.g. metaworld:spatial)."
+        )
+    module, cls = SUITES[name].split(":")
+    suite_cls = getattr(importlib.import_module(module), cls)
+    try:
+        return suite_cls(selection, options, tasks=tasks)
+    except TypeError as err:  # an option the suite does not have
+        fields = ", ".join(f.name for f in dataclasses.fields(suite_cls.Options))
+        raise ValueError(f"{spec}: {err}; this suite's options are: {fields or 'none'}.") from None
+
+
+__all__ = ["SUITES", "DataBudget", "EvalRun", "Suite", "episode", "get_suite"]

@@ -1,0 +1,81 @@
+"""The toy spatial task behind the suite contract: `toy` (one task: move the hand to a target seen only in
+the image; `task.py`). No simulator: it runs in seconds, for the quick demo and for tests.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..base import GENERATION_FILE, DataBudget, EvalRun, Suite, episode
+
+#: Episode i of an evaluation starts from seed EVAL_SEED_BASE + i; training data uses seed 0.
+EVAL_SEED_BASE = 10_000
+
+
+@dataclass(frozen=True)
+class ToyOptions:
+    """frames: steps per episode; cameras: toy camera names (a second camera sees the scene flipped)."""
+
+    frames: int = 12
+    cameras: tuple[str, ...] = ("top",)
+
+    def __post_init__(self):
+        cameras = self.cameras.split(",") if isinstance(self.cameras, str) else self.cameras
+        object.__setattr__(self, "cameras", tuple(c.strip() for c in cameras))
+
+
+class ToySuite(Suite):
+    name = "toy"
+    title = "toy spatial task"
+    Options = ToyOptions
+
+    def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
+        if selection or tasks:
+            raise ValueError(f"the toy suite has one task and no selection; got {selection or tasks!r}.")
+        super().__init__("", options)
+
+    def tasks(self) -> list[str]:
+        return ["toy"]
+
+    def build_data(self, root: Path, data: DataBudget) -> dict:
+        from .task import make_toy_dataset
+
+        started = time.perf_counter()
+        frames, cameras = self.options.frames, self.options.cameras
+        make_toy_dataset(root, data.episodes_per_task, frames, data.image_size, cameras, action_noise=data.action_noise)
+        report = {"episodes": data.episodes_per_task, "seconds": time.perf_counter() - started}
+        (root / GENERATION_FILE).write_text(json.dumps(report, indent=2))
+        return report
+
+    def evaluate(self, policy, preprocessor, postprocessor, run: EvalRun) -> dict:
+        import torch
+
+        from .task import rollout_success
+
+        def act(obs):
+            with torch.no_grad():
+                return postprocessor(policy.select_action(preprocessor(obs)))[0].numpy()
+
+        start, started = EVAL_SEED_BASE if run.start is None else run.start, time.perf_counter()
+        size = int(next(iter(policy.config.image_features.values())).shape[-1])
+        torch.manual_seed(start)  # the flow-matching noise: a rerun gives the same rollouts
+        episodes = []
+        for seed in range(start, start + run.episodes):  # one episode per seed, the action queue reset between
+            policy.reset()
+            won = rollout_success(act, 1, self.options.frames, size, self.options.cameras, seed, progress=False)
+            episodes.append(episode("toy", seed, won[0]))
+        protocol = {"seeds": f"{start} + i", "frames": self.options.frames, "image_size": size}
+        seconds = time.perf_counter() - started
+        return {"suite": self.spec, "episodes": episodes, "protocol": protocol, "seconds": seconds}
+
+    def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
+        start = EVAL_SEED_BASE if run.start is None else run.start
+        return (
+            "SmolVLA vs RetoVLA on the toy spatial task (quick demo)",
+            f"{data.episodes_per_task} scripted episodes of {self.options.frames} frames at {data.image_size} px",
+            f"{run.episodes} held-out starts (seeds {start} + i, shared by both policies); a smoke-scale run, "
+            "not the paper's benchmark",
+        )
