@@ -173,7 +173,7 @@ def _apply(batch: dict, mutation) -> None:
     kind, key, *args = mutation if len(mutation) > 1 else (*mutation, None)
     if kind == "drop":
         batch.pop(key, None)
-    elif kind == "poison" and key in batch:
+    elif kind == "poison" and key in batch and batch[key].is_floating_point():  # NaN/inf exist only in floats
         batch[key] = batch[key].clone().flatten().index_fill(0, torch.tensor([0]), args[0]).view_as(batch[key])
     elif kind == "batch" and key in batch:
         batch[key] = batch[key][:1].expand(args[0], *batch[key].shape[1:]).clone()

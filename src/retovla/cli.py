@@ -188,14 +188,7 @@ def _suite_arguments(parser: argparse.ArgumentParser, default: str | None = "met
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="retovla",
-        description="RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot "
-        "plugin `--policy.type=retovla`; these commands build the offline pieces around it.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_tiny_vlm(sub) -> None:
     p = sub.add_parser(
         "tiny-vlm",
         help="build the offline tiny SmolVLM at its stable place and print its path",
@@ -207,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebuild", action="store_true", help="rebuild even if the folder exists")
     p.set_defaults(func=_tiny_vlm)
 
+
+def _add_run(sub) -> None:
     p = sub.add_parser(
         "run",
         help="the main job: train SmolVLA (K=0) and RetoVLA (K=2) on a suite, evaluate, report",
@@ -238,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_run)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="quick toy comparison (= retovla run --preset demo --out runs/demo)",
@@ -252,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_demo)
 
+
+def _add_generate(sub) -> None:
     p = sub.add_parser(
         "generate",
         help="record a suite's scripted-expert demonstrations as a LeRobotDataset",
@@ -266,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-noise", type=float, default=0.1, help="std of noise on executed actions (default: 0.1)")
     p.set_defaults(func=_generate)
 
+
+def _add_evaluate(sub) -> None:
     p = sub.add_parser(
         "evaluate",
         help="closed-loop success of a checkpoint (or a suite's scripted expert) on held-out starts",
@@ -294,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_evaluate)
 
+
+def _add_tables(sub) -> None:
     p = sub.add_parser(
         "tables",
         help="the paired comparison of two policies' evaluation files, in the paper's table format",
@@ -308,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="also write the tables to this markdown file")
     p.set_defaults(func=_tables)
 
+
+def _add_analyze(sub) -> None:
     p = sub.add_parser(
         "analyze",
         help="register analyses: attention masses, gate sweep, noise, attention maps, vs a baseline",
@@ -334,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-length", type=int, default=None, help="with --rollouts: step limit (the suite's)")
     p.set_defaults(func=_analyze)
 
+
+def _add_check_data(sub) -> None:
     p = sub.add_parser(
         "check-data",
         help="check a LeRobotDataset folder for missing episodes, NaN/inf actions or states, broken files",
@@ -343,6 +350,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("dataset", help="the dataset folder (holding meta/ and data/)")
     p.set_defaults(func=_check_data)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="retovla",
+        description="RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot "
+        "plugin `--policy.type=retovla`; these commands build the offline pieces around it.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    _add_tiny_vlm(sub)
+    _add_run(sub)
+    _add_demo(sub)
+    _add_generate(sub)
+    _add_evaluate(sub)
+    _add_tables(sub)
+    _add_analyze(sub)
+    _add_check_data(sub)
 
     from .serving_cli import add_serving_parsers  # serve, robot-client
 

@@ -16,21 +16,16 @@ An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeR
 from __future__ import annotations
 
 import json
-import re
 import shutil
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-
-from tqdm import tqdm
 
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
-from .training import TINY_POLICY_DEFAULTS, lerobot_train_command
+from .training import TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
 
 
 @dataclass
@@ -162,30 +157,6 @@ def policy_fields(s: ExperimentSettings, vlm: Path, k: int) -> dict:
     }
 
 
-def _launcher(s: ExperimentSettings) -> list[str]:
-    if s.gpus > 1:
-        return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={s.gpus}"]
-    return [sys.executable]
-
-
-def _follow(proc: subprocess.Popen, log: Path, total: int, log_freq: int, desc: str, done_steps: int = 0) -> int:
-    """Show a progress bar (with ETA) of a lerobot-train run by reading its log; return its exit code."""
-    bar = tqdm(total=total, initial=done_steps, desc=desc, unit="step")
-    try:
-        while proc.poll() is None:
-            time.sleep(1.0)
-            seen = len(re.findall(r" step:\S+ smpl:", log.read_text(errors="ignore"))) if log.is_file() else 0
-            bar.n = min(total, done_steps + seen * log_freq)
-            bar.refresh()
-    except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait()
-        raise
-    finally:
-        bar.close()
-    return proc.returncode
-
-
 def train(
     s: ExperimentSettings, suite: Suite, data: Path, vlm: Path, seed: int, k: int, out: Path, fresh: bool = False
 ) -> dict:
@@ -203,7 +174,7 @@ def train(
         log_freq=log_freq,
         num_workers=s.num_workers,
     )
-    entry = _launcher(s) + args[1:3]  # [python | accelerate launch ...] -m lerobot.scripts.lerobot_train
+    entry = launcher(s.gpus) + args[1:3]  # [python | accelerate launch ...] -m lerobot.scripts.lerobot_train
     args = entry + args[3:]
     done = run / "done.json"
     if done.is_file() and not fresh:
@@ -223,12 +194,7 @@ def train(
         step, command = 0, args
     log = run / ("train.log" if not resume else f"train.resume{step}.log")
     started = time.perf_counter()
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(command, stdout=fh, stderr=subprocess.STDOUT, env=_env())
-        code = _follow(proc, log, s.steps, log_freq, f"train seed {seed} K={k}", step)
-    if code != 0:
-        tail = "\n".join(log.read_text(errors="ignore").splitlines()[-20:])
-        raise RuntimeError(f"lerobot-train failed (exit {code}); log {log}:\n{tail}")
+    run_lerobot_train(command, log_file=log, progress=Progress(s.steps, log_freq, f"train seed {seed} K={k}", step))
     logs = sorted(run.glob("train*.log"), key=lambda p: p.stat().st_mtime)
     record = {
         "command": args[1:],
@@ -239,12 +205,6 @@ def train(
     }
     done.write_text(json.dumps(record, indent=2))
     return record
-
-
-def _env() -> dict:
-    import os
-
-    return {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
 
 
 def evaluate_run(

@@ -14,6 +14,7 @@ import numpy as np
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
+from .training import LOG_LINE
 
 NAMES = {0: "SmolVLA"}
 ALPHA = 0.05
@@ -31,7 +32,7 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
     for log in record["logs"]:
         match = re.search(r"resume(\d+)", Path(log).name)
         start = int(match.group(1)) if match else 0
-        lines = re.findall(r" step:\S+ smpl:.*", Path(log).read_text(errors="ignore"))
+        lines = re.findall(LOG_LINE + ".*", Path(log).read_text(errors="ignore"))
         for i, line in enumerate(lines):
             step = start + (i + 1) * freq
             for name in ("loss", "register_gate"):

@@ -6,10 +6,14 @@ and runs it in a subprocess, so every run is reproducible from the printed comma
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import subprocess
 import sys
+import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 #: Settings that make the tiny offline model train sensibly on 2 CPU cores (see README).
@@ -65,23 +69,72 @@ def lerobot_train_command(
     return args
 
 
-def run_lerobot_train(
-    args: list[str], log_file: str | Path | None = None, env: Mapping[str, str] | None = None
-) -> Path:
-    """Run `lerobot-train`; return the last checkpoint's `pretrained_model` folder.
+#: A lerobot-train log line of one logged step (the progress bar and the report's curves read these).
+LOG_LINE = r" step:\S+ smpl:"
 
-    Output goes to `log_file` when given (else it is inherited). Raises RuntimeError with the log's
-    tail when training fails.
+
+def launcher(gpus: int = 1) -> list[str]:
+    """How lerobot-train is started: this Python, or accelerate's multi-GPU launch for `gpus` > 1."""
+    if gpus > 1:
+        return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={gpus}"]
+    return [sys.executable]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """A progress bar of a run: its total steps, the log frequency, a label and the steps already done."""
+
+    total: int
+    log_freq: int
+    desc: str
+    done: int = 0
+
+
+def run_lerobot_train(
+    args: list[str],
+    log_file: str | Path | None = None,
+    env: Mapping[str, str] | None = None,
+    progress: Progress | None = None,
+) -> Path | None:
+    """Run `lerobot-train` (the one runner of this project); return the last checkpoint's `pretrained_model`
+    folder (None for a `--config_path` resume, whose output folder is in its config).
+
+    Output goes to `log_file` when given (else it is inherited); with `progress`, a bar (with ETA) follows
+    the log. Raises RuntimeError with the log's tail when training fails; Ctrl-C stops the run.
     """
     full_env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1"), **(env or {})}
-    output_dir = next(Path(a.split("=", 1)[1]) for a in args if a.startswith("--output_dir="))
-    if log_file is None:
-        code = subprocess.run(args, env=full_env).returncode
-        tail = ""
-    else:
-        with open(log_file, "w") as log:
-            code = subprocess.run(args, env=full_env, stdout=log, stderr=subprocess.STDOUT).returncode
-        tail = "\n".join(Path(log_file).read_text().splitlines()[-30:])
+    output = next((Path(a.split("=", 1)[1]) for a in args if a.startswith("--output_dir=")), None)
+    with open(log_file, "w") if log_file is not None else contextlib.nullcontext() as log:
+        proc = subprocess.Popen(args, env=full_env, stdout=log, stderr=subprocess.STDOUT if log else None)
+        code = _follow(proc, log_file, progress)
     if code != 0:
+        tail = "" if log_file is None else "\n".join(Path(log_file).read_text(errors="ignore").splitlines()[-30:])
         raise RuntimeError(f"lerobot-train failed with exit code {code}:\n{' '.join(args)}\n{tail}")
-    return output_dir / "checkpoints" / "last" / "pretrained_model"
+    return None if output is None else output / "checkpoints" / "last" / "pretrained_model"
+
+
+def _follow(proc: subprocess.Popen, log_file: str | Path | None, progress: Progress | None) -> int:
+    """Wait for `proc`, moving the progress bar as the log shows steps; return its exit code."""
+    if progress is None or log_file is None:
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+            proc.wait()
+            raise
+    from tqdm import tqdm
+
+    bar = tqdm(total=progress.total, initial=progress.done, desc=progress.desc, unit="step")
+    try:
+        while proc.poll() is None:
+            time.sleep(1.0)
+            seen = len(re.findall(LOG_LINE, Path(log_file).read_text(errors="ignore")))
+            bar.n = min(progress.total, progress.done + seen * progress.log_freq)
+            bar.refresh()
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.wait()
+        raise
+    finally:
+        bar.close()
+    return proc.returncode
