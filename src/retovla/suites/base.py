@@ -52,6 +52,12 @@ class EvalRun:
     progress: str | None = None
 
 
+def names(value: str | tuple | list) -> tuple[str, ...]:
+    """A tuple of names from "a,b" (a command line's --option) or a sequence."""
+    parts = value.split(",") if isinstance(value, str) else value
+    return tuple(str(p).strip() for p in parts if str(p).strip())
+
+
 def episode(task: str, start: int, success: bool, **extra) -> dict:
     """One evaluated episode in the shape every suite returns."""
     return {"task": task, "start": int(start), "success": bool(success), "extra": extra}

@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..base import DataBudget, EvalRun, Suite, episode
+from ..base import DataBudget, EvalRun, Suite, episode, names
 
 
 @dataclass(frozen=True)
@@ -23,8 +23,7 @@ class MetaWorldOptions:
     episode_length: int = 150
 
     def __post_init__(self):
-        cameras = self.cameras.split(",") if isinstance(self.cameras, str) else self.cameras
-        object.__setattr__(self, "cameras", tuple(c.strip() for c in cameras))
+        object.__setattr__(self, "cameras", names(self.cameras))
 
 
 class MetaWorldSuite(Suite):

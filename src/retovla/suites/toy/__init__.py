@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..base import GENERATION_FILE, DataBudget, EvalRun, Suite, episode
+from ..base import GENERATION_FILE, DataBudget, EvalRun, Suite, episode, names
 
 #: Episode i of an evaluation starts from seed EVAL_SEED_BASE + i; training data uses seed 0.
 EVAL_SEED_BASE = 10_000
@@ -23,8 +23,7 @@ class ToyOptions:
     cameras: tuple[str, ...] = ("top",)
 
     def __post_init__(self):
-        cameras = self.cameras.split(",") if isinstance(self.cameras, str) else self.cameras
-        object.__setattr__(self, "cameras", tuple(c.strip() for c in cameras))
+        object.__setattr__(self, "cameras", names(self.cameras))
 
 
 class ToySuite(Suite):
