@@ -30,6 +30,7 @@ from lerobot.utils.import_utils import require_package
 from torch import Tensor
 
 from .configuration_retovla import RetoVLAConfig
+from .cpu_bfloat16 import slow_bfloat16_message
 from .fast_inference import ChunkPlan, release, sdpa_attention
 from .registers import RegisterInjection, SpatialContextAggregator, append_registers, register_logit_bias
 from .validation import check_batch, check_dataset_features
@@ -291,7 +292,17 @@ class RetoVLAPolicy(SmolVLAPolicy):
     def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """SmolVLA's chunk prediction (behind select_action and predict_action_chunk), after `check_batch`."""
         batch = check_batch(batch, self.config, vocab_size=self._vocab_size())
+        self._warn_slow_bfloat16()
         return super()._get_action_chunk(batch, noise, **kwargs)
+
+    def _warn_slow_bfloat16(self) -> None:
+        """Once per policy: bfloat16 weights on a CPU without bfloat16 instructions (cpu_bfloat16.py)."""
+        if getattr(self, "_bfloat16_checked", False):
+            return
+        self._bfloat16_checked = True
+        message = slow_bfloat16_message(self, self.model.action_out_proj.weight.device)
+        if message:
+            logger.warning(message)
 
     def _vocab_size(self) -> int:
         return self.model.vlm_with_expert.get_vlm_model().text_model.get_input_embeddings().num_embeddings

@@ -59,7 +59,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     from .suites import EvalRun
 
     suite = _suite(args)
-    source = PolicySource(args.checkpoint, args.n_action_steps, args.device, args.register_noise)
+    source = PolicySource(args.checkpoint, args.n_action_steps, args.device, args.register_noise, args.float32)
     videos_dir = args.videos_dir or str(Path(args.out).parent / "videos")
     run = EvalRun(
         args.episodes, args.start, args.episode_length, args.image_size, args.batch_size, args.videos, videos_dir
@@ -328,6 +328,12 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--videos", type=int, default=0, help="episodes per task to save as video (default: 0)")
     p.add_argument("--videos-dir", default=None, help="where videos go (default: next to --out)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument(
+        "--float32",
+        action="store_true",
+        help="cast the policy's weights to float32 before evaluating (exact): a load_vlm_weights=true checkpoint "
+        "is mostly bfloat16, which is many times slower on CPUs without AVX512-BF16/AMX",
+    )
     p.add_argument("--out", default="eval.json", help="per-episode results JSON (default: eval.json)")
     p.add_argument(
         "--register-noise",

@@ -34,8 +34,11 @@ def identity_processors():
     return identity_pipeline(), post
 
 
-def load_checkpoint(checkpoint: str | Path, n_action_steps: int | None = None, device: str = "cpu"):
-    """(policy, preprocessor, postprocessor) of a LeRobot checkpoint folder, any policy type."""
+def load_checkpoint(
+    checkpoint: str | Path, n_action_steps: int | None = None, device: str = "cpu", float32: bool = False
+):
+    """(policy, preprocessor, postprocessor) of a LeRobot checkpoint folder, any policy type; `float32` casts
+    every weight to float32 (exact for bfloat16 weights; for CPUs without bfloat16 instructions)."""
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
@@ -57,6 +60,8 @@ def load_checkpoint(checkpoint: str | Path, n_action_steps: int | None = None, d
             )
         cfg.n_action_steps = n_action_steps
     policy = get_policy_class(cfg.type).from_pretrained(checkpoint, config=cfg)
+    if float32:
+        policy.float()
     pre, post = make_pre_post_processors(
         cfg, pretrained_path=str(checkpoint), preprocessor_overrides={"device_processor": {"device": device}}
     )
@@ -66,12 +71,14 @@ def load_checkpoint(checkpoint: str | Path, n_action_steps: int | None = None, d
 @dataclass(frozen=True)
 class PolicySource:
     """What a worker loads: a checkpoint folder (or "expert": the suite's scripted expert), the actions
-    executed per chunk, the torch device, and the paper's register-noise test (scale; 0: off)."""
+    executed per chunk, the torch device, the paper's register-noise test (scale; 0: off), and whether to
+    cast the weights to float32 first."""
 
     checkpoint: str
     n_action_steps: int | None = None
     device: str = "cpu"
     register_noise: float = 0.0
+    float32: bool = False
 
     def check(self) -> None:
         """Fail here, with the fix, rather than in a worker process."""
@@ -90,7 +97,7 @@ class PolicySource:
         if self.checkpoint == "expert":
             yield suite.expert()
             return
-        policy, pre, post = load_checkpoint(self.checkpoint, self.n_action_steps, self.device)
+        policy, pre, post = load_checkpoint(self.checkpoint, self.n_action_steps, self.device, self.float32)
         if not self.register_noise:
             yield policy, pre, post
             return
