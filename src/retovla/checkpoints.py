@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .arms import DEFAULT_GATE, run_arm
+
 
 def saved_checkpoints(lerobot_dir: str | Path) -> dict[int, Path]:
     """{training step: pretrained_model folder} of every checkpoint lerobot-train saved under `lerobot_dir`."""
@@ -36,8 +38,8 @@ def best_step(validation: dict[int, dict]) -> int:
 
 
 def plot_validation(runs: list[dict], path: Path) -> bool:
-    """Validation success against training step, one line per (K, training seed); False if nothing to plot."""
-    curves = [(r["k"], r["seed"], r["validation"]) for r in runs if r.get("validation")]
+    """Validation success against training step, one line per (arm, training seed); False if nothing to plot."""
+    curves = [(run_arm(r), r["seed"], r["validation"]) for r in runs if r.get("validation")]
     if not curves:
         return False
     import matplotlib
@@ -46,9 +48,10 @@ def plot_validation(runs: list[dict], path: Path) -> bool:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for k, seed, validation in curves:
+    for arm, seed, validation in curves:
         steps = sorted(validation)
-        label = f"{'SmolVLA' if k == 0 else f'RetoVLA K={k}'} seed {seed}"
+        gate = "" if arm.gate == DEFAULT_GATE else f" {arm.gate}"
+        label = f"{'SmolVLA' if arm.k == 0 else f'RetoVLA K={arm.k}{gate}'} seed {seed}"
         ax.plot(steps, [100 * success_rate(validation[s]) for s in steps], marker="o", label=label)
     ax.set(xlabel="training step", ylabel="validation success (%)", title="Success on the validation split")
     ax.set_ylim(-5, 105)
@@ -61,7 +64,7 @@ def plot_validation(runs: list[dict], path: Path) -> bool:
 
 
 def validation_table(runs: list[dict]) -> list[str]:
-    """Markdown: validation success of every checkpoint per (K, seed), and the step picked."""
+    """Markdown: validation success of every checkpoint per (arm, seed), and the step picked."""
     with_curves = [r for r in runs if r.get("validation")]
     if not with_curves:
         return []
@@ -69,7 +72,7 @@ def validation_table(runs: list[dict]) -> list[str]:
     lines = ["| Policy | seed | " + " | ".join(f"step {s}" for s in steps) + " | best |"]
     lines.append("|---|---|" + "---|" * len(steps) + "---|")
     for r in with_curves:
-        name = "SmolVLA (K=0)" if r["k"] == 0 else f"RetoVLA (K={r['k']})"
+        name = "SmolVLA (K=0)" if r["k"] == 0 else run_arm(r).label
         cells = [f"{100 * success_rate(r['validation'][s]):.0f}%" if s in r["validation"] else "" for s in steps]
         lines.append(f"| {name} | {r['seed']} | " + " | ".join(cells) + f" | step {r['best']['step']} |")
     return lines

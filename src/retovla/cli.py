@@ -122,6 +122,10 @@ def _run(args: argparse.Namespace) -> None:
         if 0 not in ks or len(ks) < 2:
             raise ValueError(f"--registers must list K=0 (the baseline) and at least one K > 0; got {args.registers}.")
         overrides["registers"] = ks
+    if args.gates is not None:
+        from .arms import parse_gates
+
+        overrides["gates"] = parse_gates(args.gates)
     settings = preset(args.preset, **overrides)
     command = "retovla " + shlex.join(args.argv)
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
@@ -132,7 +136,7 @@ def _run(args: argparse.Namespace) -> None:
 def _demo(args: argparse.Namespace) -> None:
     """`retovla demo` is `retovla run --preset demo --out runs/demo`."""
     args.preset = "demo"
-    for name in ("suite", "tasks", "option", "seeds", "registers", "device", "gpus"):
+    for name in ("suite", "tasks", "option", "seeds", "registers", "gates", "device", "gpus"):
         setattr(args, name, None)
     _run(args)
 
@@ -242,6 +246,15 @@ def _add_run(sub) -> None:
         "--registers",
         default=None,
         help="register counts to compare, with 0 (default: 0,2); the paper's ablation: 0,2,4,12,16",
+    )
+    p.add_argument(
+        "--gates",
+        default=None,
+        metavar="MODE[,MODE...]",
+        help="gate modes to compare (docs/gates.md): scalar (the paper's), logit, query, e.g. scalar,logit,query. "
+        "Each K > 0 of --registers is trained once per mode, K=0 once (it has no gate), and every arm is compared "
+        "with K=0. Arms are named k2 (scalar: the names of a run without --gates) and k2_logit, k2_query "
+        "(default: scalar only)",
     )
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
     p.add_argument("--gpus", type=int, default=None, help="> 1: multi-GPU training through accelerate launch")

@@ -5,11 +5,14 @@ the demonstrations and runs the evaluation; this module only orders the phases. 
 under `out/` that is reused when it was finished with the same settings:
 
   data/<suite key>/           scripted-expert demonstrations (LeRobotDataset)    retovla_generation.json = done
-  train/seed<s>/k<K>/         lerobot-train output (checkpoints every steps/4)   done.json = done
-  eval/seed<s>/k<K>.json      the last checkpoint on the suite's held-out test starts  the file = done
-  eval/seed<s>/k<K>_validation_step<N>.json   every saved checkpoint on the validation starts
-  eval/seed<s>/k<K>_best.json the best checkpoint on validation, on the test starts (when it is not the last)
+  train/seed<s>/<arm>/        lerobot-train output (checkpoints every steps/4)   done.json = done
+  eval/seed<s>/<arm>.json     the last checkpoint on the suite's held-out test starts  the file = done
+  eval/seed<s>/<arm>_validation_step<N>.json   every saved checkpoint on the validation starts
+  eval/seed<s>/<arm>_best.json the best checkpoint on validation, on the test starts (when it is not the last)
   report/                     report.md, plots, config.json, commands.txt        always rewritten
+
+An arm is a register count K and, for K > 0, a gate mode (`retovla.arms`): `k0`, `k2` (the paper's
+scalar gate), `k2_logit`, `k2_query` with `gates=("scalar", "logit", "query")`.
 
 An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own
 `--resume=true`; `fresh=True` redoes everything.
@@ -25,6 +28,7 @@ from pathlib import Path
 
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
+from .arms import DEFAULT_GATE, Arm, plan_arms
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
 from .training import TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
@@ -49,6 +53,9 @@ class ExperimentSettings:
     val_episodes: int = 5  # validation episodes per task for every saved checkpoint (0: evaluate `last` only)
     seeds: tuple[int, ...] = (0,)
     registers: tuple[int, ...] = (0, 2)
+    # gate modes to compare (retovla.arms): each K > 0 trained once per mode, K = 0 once; None: one arm per K
+    # with the scalar gate's names (`k2`), the gate `policy_extra` may set
+    gates: tuple[str, ...] | None = None
     register_layers: str = "last"
     device: str = "cpu"
     gpus: int = 1  # > 1: multi-GPU through accelerate launch
@@ -63,6 +70,16 @@ class ExperimentSettings:
 
     def eval_run(self, progress: str | None = None) -> EvalRun:
         return EvalRun(self.eval_episodes, episode_length=self.eval_episode_length, progress=progress)
+
+    def arms(self) -> list[Arm]:
+        """Every arm the job trains per seed (`retovla.arms.plan_arms`), the settings checked."""
+        if self.gates is not None and "register_gate" in self.policy_extra:
+            raise ValueError(
+                f"register_gate is set twice: by gates {','.join(self.gates)} and by policy_extra "
+                f"register_gate={self.policy_extra['register_gate']!r}. Drop register_gate from policy_extra "
+                "(gates sets it per arm), or drop gates to train one gate mode through policy_extra."
+            )
+        return plan_arms(self.registers, self.gates)
 
 
 #: Named budgets. "default" fits 20 minutes on 2 CPU cores; "stats" is the statistically meaningful
@@ -146,6 +163,7 @@ def preset(name: str, **overrides) -> ExperimentSettings:
         raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(PRESETS)}.")
     s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
     s.make_suite()  # an unknown suite, task or option fails here, before anything runs
+    s.arms()  # and so do unknown gate modes
     return s
 
 
@@ -159,7 +177,9 @@ def build_data(s: ExperimentSettings, suite: Suite, out: Path, fresh: bool = Fal
     return root
 
 
-def policy_fields(s: ExperimentSettings, vlm: Path, k: int) -> dict:
+def policy_fields(s: ExperimentSettings, vlm: Path, k: int, gate: str = DEFAULT_GATE) -> dict:
+    """The `--policy.*` fields of one arm; `register_gate` only off the scalar default, so the paper's arms
+    keep the command lines (and hence the finished runs) of before."""
     return {
         "type": "retovla",
         "vlm_model_name": str(vlm),
@@ -174,18 +194,28 @@ def policy_fields(s: ExperimentSettings, vlm: Path, k: int) -> dict:
         **TINY_POLICY_DEFAULTS,
         "device": s.device,
         **s.policy_extra,
+        **({"register_gate": gate} if gate != DEFAULT_GATE else {}),
     }
 
 
 def train(
-    s: ExperimentSettings, suite: Suite, data: Path, vlm: Path, seed: int, k: int, out: Path, fresh: bool = False
+    s: ExperimentSettings,
+    suite: Suite,
+    data: Path,
+    vlm: Path,
+    seed: int,
+    k: int,
+    out: Path,
+    fresh: bool = False,
+    gate: str = DEFAULT_GATE,
 ) -> dict:
-    run = out / "train" / f"seed{seed}" / f"k{k}"
+    arm = Arm(k, gate)
+    run = out / "train" / f"seed{seed}" / arm.name
     log_freq = max(1, min(50, s.steps // 20))
     args = lerobot_train_command(
         data,
         run / "lerobot",
-        policy_fields(s, vlm, k),
+        policy_fields(s, vlm, k, gate),
         repo_id=f"local/retovla_{suite.name}",
         steps=s.steps,
         batch_size=s.batch_size,
@@ -214,7 +244,8 @@ def train(
         step, command = 0, args
     log = run / ("train.log" if not resume else f"train.resume{step}.log")
     started = time.perf_counter()
-    run_lerobot_train(command, log_file=log, progress=Progress(s.steps, log_freq, f"train seed {seed} K={k}", step))
+    progress = Progress(s.steps, log_freq, f"train seed {seed} {_progress_name(arm)}", step)
+    run_lerobot_train(command, log_file=log, progress=progress)
     logs = sorted(run.glob("train*.log"), key=lambda p: p.stat().st_mtime)
     record = {
         "command": args[1:],
@@ -246,29 +277,41 @@ def evaluate_run(
     return results
 
 
+def _progress_name(arm: Arm) -> str:
+    return f"K={arm.k}" if arm.gate == DEFAULT_GATE else f"K={arm.k} {arm.gate} gate"
+
+
 def evaluate_policy(
-    s: ExperimentSettings, suite: Suite, record: dict, seed: int, k: int, out: Path, fresh: bool = False
+    s: ExperimentSettings,
+    suite: Suite,
+    record: dict,
+    seed: int,
+    k: int,
+    out: Path,
+    fresh: bool = False,
+    gate: str = DEFAULT_GATE,
 ) -> dict:
     """The last checkpoint on the test split; with `val_episodes`, every saved checkpoint on the validation
     split and the best of them (`checkpoints.best_step`) on the test split too."""
     from .checkpoints import best_step, saved_checkpoints
 
-    folder, name = out / "eval" / f"seed{seed}", f"seed {seed} K={k}"
+    arm = Arm(k, gate)
+    folder, name, stem = out / "eval" / f"seed{seed}", f"seed {seed} {_progress_name(arm)}", arm.name
     test = s.eval_run(progress=f"eval {name}")
-    entry = {"seed": seed, "k": k, "train": record}
-    entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"k{k}.json", test, fresh)
+    entry = {"seed": seed, "k": k, "gate": gate, "train": record}
+    entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"{stem}.json", test, fresh)
     if not s.val_episodes:
         return entry
     saved = saved_checkpoints(Path(record["checkpoint"]).parents[2])
     val = replace(test, episodes=s.val_episodes, split="validation", progress=f"validation {name}")
     validation = {
-        step: evaluate_run(s, suite, str(model), record, folder / f"k{k}_validation_step{step}.json", val, fresh)
+        step: evaluate_run(s, suite, str(model), record, folder / f"{stem}_validation_step{step}.json", val, fresh)
         for step, model in saved.items()
     }
     best, last = best_step(validation), max(saved)
     best_eval = entry["eval"]
     if best != last:
-        best_eval = evaluate_run(s, suite, str(saved[best]), record, folder / f"k{k}_best.json", test, fresh)
+        best_eval = evaluate_run(s, suite, str(saved[best]), record, folder / f"{stem}_best.json", test, fresh)
     return entry | {"validation": validation, "best": {"step": best, "last_step": last, "eval": best_eval}}
 
 
@@ -279,13 +322,13 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    suite = s.make_suite()
+    suite, arms = s.make_suite(), s.arms()
     vlm = ensure_tiny_vlm("tiny")
     data = build_data(s, suite, out, fresh)
     runs = []
     for seed in s.seeds:
-        for k in s.registers:
-            record = train(s, suite, data, vlm, seed, k, out, fresh)
-            runs.append(evaluate_policy(s, suite, record, seed, k, out, fresh))
+        for arm in arms:
+            record = train(s, suite, data, vlm, seed, arm.k, out, fresh, gate=arm.gate)
+            runs.append(evaluate_policy(s, suite, record, seed, arm.k, out, fresh, gate=arm.gate))
     wall = time.perf_counter() - started
     return write_report(s, suite, runs, out / "report", wall_s=wall, command=command, data=data)

@@ -11,20 +11,21 @@ from pathlib import Path
 
 import numpy as np
 
+from .arms import DEFAULT_GATE, Arm, run_arm
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
 from .stats import SE_LABEL, percent_points
 from .training import LOG_LINE
 
-NAMES = {0: "SmolVLA"}
 ALPHA = 0.05
 PAPER_SIM_GAIN = 0.12  # Table III: MSR 62.8% -> 74.8%
 PAPER_LIBERO_MAX = 0.01  # Table II: the largest LIBERO change, Object 70.8% -> 71.8%
 
 
 def policy_name(k: int) -> str:
-    return NAMES.get(k, f"RetoVLA (K={k})")
+    """The name of K's arm under the paper's scalar gate (`Arm.label` names every arm)."""
+    return Arm(k).label
 
 
 # ----------------------------------------------------------------------------------------- curves
@@ -45,36 +46,43 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
     return dict(curves)
 
 
+GATE_LOGIT = "model.register_injection.gate.logit"  # g ("scalar", "logit")
+QUERY_BIAS = re.compile(r"model\.register_injection\.gate\.proj\.\d+\.bias")  # every layer's b_l ("query")
+
+
 def checkpoint_gates(record: dict) -> dict[int, float]:
-    """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals)."""
+    """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals); for the query
+    gate the mean over layers of sigmoid(b_l), the value the log shows (a token with w_l . x_i = 0)."""
     from safetensors import safe_open
 
     folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
     gates = {}
     for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
         with safe_open(str(weights), "pt") as f:
-            if "model.register_injection.gate.logit" in f.keys():  # noqa: SIM118 (safe_open has no __contains__)
-                logit = f.get_tensor("model.register_injection.gate.logit").item()
-                gates[int(weights.parents[1].name)] = float(1 / (1 + np.exp(-logit)))
+            names = [n for n in f.keys() if n == GATE_LOGIT or QUERY_BIAS.fullmatch(n)]  # noqa: SIM118 (safe_open: keys() only)
+            logits = [f.get_tensor(n).float().reshape(-1)[0].item() for n in names]
+        if logits:
+            gates[int(weights.parents[1].name)] = float(np.mean([1 / (1 + np.exp(-g)) for g in logits]))
     return gates
 
 
 # ------------------------------------------------------------------------------------------ table
-def compare(runs: list[dict], tasks: list[str], base_k: int, k: int) -> dict:
-    """Per-task and overall success of K=base_k vs K=k, pooled over seeds, paired by (seed, task, start);
-    with each training seed's mean success over tasks."""
+def compare(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str = DEFAULT_GATE) -> dict:
+    """Per-task and overall success of K=base_k vs the arm (K=k, `gate`), pooled over seeds, paired by
+    (seed, task, start); with each training seed's mean success over tasks ({seed: {base_k: .., k: ..}})."""
+    base, new = Arm(base_k), Arm(k, gate)
 
-    def results(kk: int) -> list[dict]:
-        return [{**run["eval"], "training_seed": run["seed"]} for run in runs if run["k"] == kk]
+    def results(arm: Arm) -> list[dict]:
+        return [{**run["eval"], "training_seed": run["seed"]} for run in runs if run_arm(run) == arm]
 
-    cmp = paired_comparison(outcomes(results(base_k)), outcomes(results(k)), tasks)
+    cmp = paired_comparison(outcomes(results(base)), outcomes(results(new)), tasks)
     per_seed = {}
     for seed in sorted({r["seed"] for r in runs}):
         rates = {}
-        for kk in (base_k, k):
-            run = next(r for r in runs if r["seed"] == seed and r["k"] == kk)
+        for arm in (base, new):
+            run = next(r for r in runs if r["seed"] == seed and run_arm(r) == arm)
             per_task = summarize_tasks(run["eval"]["episodes"], tasks)
-            rates[kk] = float(np.mean([t["rate"] for t in per_task.values()]))
+            rates[arm.k] = float(np.mean([t["rate"] for t in per_task.values()]))
         per_seed[seed] = rates
     return {**cmp, "per_seed": per_seed}
 
@@ -168,23 +176,24 @@ def detectable_sentence(row: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------------ plots
-def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str) -> bool:
+def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str) -> list[str]:
+    """One line per run whose log has the curve `name`; the lines' labels (empty: nothing drawn, no file)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    drawn = False
+    drawn = []
     for run in runs:
         curve = training_curves(run["train"]).get(name, {})
         if curve:
             steps = sorted(curve)
-            ax.plot(steps, [curve[s] for s in steps], label=f"{policy_name(run['k'])}, seed {run['seed']}")
-            drawn = True
+            drawn.append(f"{run_arm(run).label}, seed {run['seed']}")
+            ax.plot(steps, [curve[s] for s in steps], label=drawn[-1])
     if not drawn:
         plt.close(fig)
-        return False
+        return drawn
     ax.set_xlabel("training step")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -193,10 +202,10 @@ def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-    return True
+    return drawn
 
 
-def plot_success(cmp: dict, tasks: list[str], k: int, path: Path) -> None:
+def plot_success(cmp: dict, tasks: list[str], arm: Arm, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -205,9 +214,7 @@ def plot_success(cmp: dict, tasks: list[str], k: int, path: Path) -> None:
     labels = [*tasks, "overall"]
     x = np.arange(len(labels))
     fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.8))
-    for offset, (rate, ci, name) in enumerate(
-        [("base_rate", "base_ci", "SmolVLA"), ("new_rate", "new_ci", policy_name(k))]
-    ):
+    for offset, (rate, ci, name) in enumerate([("base_rate", "base_ci", "SmolVLA"), ("new_rate", "new_ci", arm.label)]):
         rates = np.array([cmp["rows"][t][rate] for t in labels])
         low = np.array([cmp["rows"][t][ci][0] for t in labels])
         high = np.array([cmp["rows"][t][ci][1] for t in labels])
@@ -231,43 +238,67 @@ def plot_success(cmp: dict, tasks: list[str], k: int, path: Path) -> None:
     plt.close(fig)
 
 
-def ablation_section(comparisons: dict, tasks: list[str], folder: Path) -> list[str]:
-    """The appendix's register-count ablation: MSR per K, against the K=0 baseline, and a plot."""
+def ablation_section(comparisons: dict[Arm, dict], tasks: list[str], folder: Path) -> list[str]:
+    """The appendix's register-count ablation: MSR per arm against the K=0 baseline, and a plot. With one
+    gate mode, one row per K; with several, one row per (K, gate mode), a Gate column and a line per mode."""
+    first = next(iter(comparisons.values()))
+    base_msr = float(np.mean([first["rows"][t]["base_rate"] for t in tasks]))
+    rows = [(Arm(0), base_msr, first["rows"]["overall"]["base_ci"], None)]
+    for arm, cmp in sorted(comparisons.items()):
+        msr = float(np.mean([cmp["rows"][t]["new_rate"] for t in tasks]))
+        rows.append((arm, msr, cmp["rows"]["overall"]["new_ci"], cmp["rows"]["overall"]["mcnemar"]["pvalue"]))
+    modes = list(dict.fromkeys(arm.gate for arm in comparisons))
+    lines = _ablation_table(rows, base_msr, several=len(modes) > 1)
+    _plot_ablation(rows, modes, folder / "ablation.png")
+    return [*lines, "", "![register-count ablation](ablation.png)", ""]
+
+
+def _ablation_table(rows: list[tuple], base_msr: float, several: bool) -> list[str]:
+    gate_head, gate_rule = (" Gate |", "---|") if several else ("", "")
+    lines = [
+        "## Register-count and gate-mode ablation" if several else "## Register-count ablation",
+        "",
+        f"| Model | # Register Tokens |{gate_head} MSR | 95% CI (all episodes) | Δ vs K=0 | McNemar p |",
+        f"|---|---|{gate_rule}---|---|---|---|",
+    ]
+    for arm, msr, ci, p in rows:
+        name = "SmolVLA (baseline)" if arm.k == 0 else "RetoVLA"
+        if not several and arm.gate != DEFAULT_GATE:
+            name = f"RetoVLA ({arm.gate} gate)"
+        gate = (" none |" if arm.k == 0 else f" {arm.gate} |") if several else ""
+        delta, pval = ("", "") if p is None else (f"{100 * (msr - base_msr):+.1f}%p", f"{p:.3f}")
+        lines.append(f"| {name} | {arm.k} |{gate} {_pct(msr)} | [{_pct(ci[0])}, {_pct(ci[1])}] | {delta} | {pval} |")
+    return lines
+
+
+def _plot_ablation(rows: list[tuple], modes: list[str], path: Path) -> None:
+    """MSR against K with 95% CIs, one line per gate mode from the shared K=0 point (offset sideways)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    first = next(iter(comparisons.values()))
-    base_msr = float(np.mean([first["rows"][t]["base_rate"] for t in tasks]))
-    rows = [(0, base_msr, first["rows"]["overall"]["base_ci"], None)]
-    for k, cmp in sorted(comparisons.items(), key=lambda kv: int(kv[0])):
-        msr = float(np.mean([cmp["rows"][t]["new_rate"] for t in tasks]))
-        rows.append((int(k), msr, cmp["rows"]["overall"]["new_ci"], cmp["rows"]["overall"]["mcnemar"]["pvalue"]))
-    lines = [
-        "## Register-count ablation",
-        "",
-        "| Model | # Register Tokens | MSR | 95% CI (all episodes) | Δ vs K=0 | McNemar p |",
-        "|---|---|---|---|---|---|",
-    ]
-    for k, msr, ci, p in rows:
-        name = "SmolVLA (baseline)" if k == 0 else "RetoVLA"
-        delta, pval = ("", "") if p is None else (f"{100 * (msr - base_msr):+.1f}%p", f"{p:.3f}")
-        lines.append(f"| {name} | {k} | {_pct(msr)} | [{_pct(ci[0])}, {_pct(ci[1])}] | {delta} | {pval} |")
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    ks = [r[0] for r in rows]
-    msr = np.array([r[1] for r in rows])
-    err = np.array([[r[1] - r[2][0] for r in rows], [r[2][1] - r[1] for r in rows]])
-    ax.errorbar(ks, 100 * msr, yerr=100 * err, fmt="o-", capsize=3)
+    base = rows[0]
+    for i, mode in enumerate(modes):
+        line = [base, *(r for r in rows if r[0].k and r[0].gate == mode)]
+        shift = 0.0 if len(modes) == 1 else 0.15 * (i - (len(modes) - 1) / 2)
+        ks = [r[0].k + (shift if r[0].k else 0.0) for r in line]
+        msr = np.array([r[1] for r in line])
+        err = np.array([[r[1] - r[2][0] for r in line], [r[2][1] - r[1] for r in line]])
+        label = None if len(modes) == 1 else f"{mode} gate"
+        ax.errorbar(ks, 100 * msr, yerr=100 * err, fmt="o-", capsize=3, label=label)
     ax.set_xlabel("number of register tokens K")
     ax.set_ylabel("mean success rate (%)")
-    ax.set_title("Register-count ablation (95% Wilson CI)")
+    title = "Register-count ablation" if len(modes) == 1 else "Register counts and gate modes"
+    ax.set_title(f"{title} (95% Wilson CI)")
     ax.set_ylim(0, 105)
     ax.grid(alpha=0.3)
+    if len(modes) > 1:
+        ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(folder / "ablation.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return [*lines, "", "![register-count ablation](ablation.png)", ""]
 
 
 # ----------------------------------------------------------------------------------------- report
@@ -326,12 +357,12 @@ def _setup_lines(s, suite) -> list[str]:
     ]
 
 
-def _suite_tables(suite, runs: list[dict], base_k: int, k: int, folder: Path) -> list[str]:
-    """The tables the suite adds (LIBERO: the paper's format, its skill plot `<suite>_skills_k<k>.png`);
+def _suite_tables(suite, runs: list[dict], base_k: int, arm: Arm, folder: Path) -> list[str]:
+    """The tables the suite adds (LIBERO: the paper's format, its skill plot `<suite>_skills_<arm>.png`);
     episodes pair within a training seed."""
-    base = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == base_k]
-    cand = [{**r["eval"], "training_seed": r["seed"]} for r in runs if r["k"] == k]
-    lines = suite.extra_tables(base, cand, folder / f"{suite.name}_skills_k{k}.png")
+    base = [{**r["eval"], "training_seed": r["seed"]} for r in runs if run_arm(r) == Arm(base_k)]
+    cand = [{**r["eval"], "training_seed": r["seed"]} for r in runs if run_arm(r) == arm]
+    lines = suite.extra_tables(base, cand, folder / f"{suite.name}_skills_{arm.name}.png")
     return ["", *lines] if lines else []
 
 
@@ -372,7 +403,21 @@ def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float) -> list[st
     ]
 
 
-def _verdict_lines(cmp: dict, base_k: int, k: int) -> list[str]:
+def _gate_lines(s) -> list[str]:
+    """With `gates`: which modes are compared, and that K=0 is trained once (it has no gate)."""
+    if s.gates is None:
+        return []
+    modes = ", ".join(f"{m} (the paper's)" if m == DEFAULT_GATE else m for m in s.gates)
+    return [
+        f"Gate modes compared (`--gates`, docs/gates.md): {modes}. Each K > 0 is trained once per mode on the same "
+        "data, seeds and budget; K = 0 has no registers and so no gate, and is trained once per seed: every arm is "
+        "compared with that one baseline, paired by (seed, task, start). Arms are named k<K> for the scalar gate "
+        "and k<K>_<mode> otherwise (folders, plots, summary.json's keys without the k).",
+        "",
+    ]
+
+
+def _verdict_lines(cmp: dict, base_k: int, arm: Arm) -> list[str]:
     """What the pooled McNemar test says, and the spread of mean success over training seeds."""
     overall = cmp["rows"]["overall"]
     p = overall["mcnemar"]["pvalue"]
@@ -386,28 +431,30 @@ def _verdict_lines(cmp: dict, base_k: int, k: int) -> list[str]:
     ]
     if len(cmp["per_seed"]) > 1:
         base = [v[base_k] for v in cmp["per_seed"].values()]
-        new = [v[k] for v in cmp["per_seed"].values()]
+        new = [v[arm.k] for v in cmp["per_seed"].values()]
         spread = [f"{_pct(np.mean(x))} ± {100 * np.std(x, ddof=1):.1f}" for x in (base, new)]
         lines.append(
             f"Over {len(base)} training seeds, mean success over tasks: SmolVLA {spread[0]}, "
-            f"{policy_name(k)} {spread[1]} (± sample SD over seeds)."
+            f"{arm.label} {spread[1]} (± sample SD over seeds)."
         )
     return lines
 
 
-def _comparison_section(suite, runs: list[dict], base_k: int, k: int, folder: Path) -> tuple[dict, list[str]]:
-    """One comparison, K=base_k vs K=k: its statistics, its table, verdict, suite tables and plot."""
+def _comparison_section(suite, runs: list[dict], base_k: int, arm: Arm, folder: Path) -> tuple[dict, list[str]]:
+    """One comparison, K=base_k vs the arm: its statistics, its table, verdict, suite tables and plot."""
     tasks = suite.tasks()
-    cmp = compare(runs, tasks, base_k, k)
-    lines = [f"## Success rates: SmolVLA vs {policy_name(k)}", "", *table_markdown(cmp, tasks, k), ""]
-    lines += _verdict_lines(cmp, base_k, k)
-    lines += _suite_tables(suite, runs, base_k, k, folder)
-    plot_success(cmp, tasks, k, folder / f"success_k{k}.png")
-    lines += ["", f"![success per task](success_k{k}.png)", ""]
+    cmp = compare(runs, tasks, base_k, arm.k, arm.gate)
+    lines = [f"## Success rates: SmolVLA vs {arm.label}", "", *table_markdown(cmp, tasks, arm.label), ""]
+    lines += _verdict_lines(cmp, base_k, arm)
+    lines += _suite_tables(suite, runs, base_k, arm, folder)
+    plot_success(cmp, tasks, arm, folder / f"success_{arm.name}.png")
+    lines += ["", f"![success per task](success_{arm.name}.png)", ""]
     return cmp, lines
 
 
-def _checkpoint_section(suite, runs: list[dict], base_k: int, folder: Path, summary: dict) -> list[str]:
+def _checkpoint_section(
+    suite, runs: list[dict], base_k: int, arms: list[Arm], folder: Path, summary: dict
+) -> list[str]:
     """Last vs best on validation: validation success of every checkpoint, the steps chosen, and the test-split
     comparison of each policy's best checkpoint (`checkpoints.py`)."""
     from .checkpoints import plot_validation, validation_table
@@ -429,11 +476,11 @@ def _checkpoint_section(suite, runs: list[dict], base_k: int, folder: Path, summ
     if plot_validation(runs, folder / "validation.png"):
         lines += ["![validation success against training step](validation.png)", ""]
     summary["comparisons_best_on_validation"] = {}
-    for k in sorted({r["k"] for r in runs} - {base_k}):
-        cmp = compare(best_runs, tasks, base_k, k)
-        summary["comparisons_best_on_validation"][str(k)] = cmp
-        lines += [f"### Best on validation: SmolVLA vs {policy_name(k)}, test starts", ""]
-        lines += [*table_markdown(cmp, tasks, k), "", *_verdict_lines(cmp, base_k, k), ""]
+    for arm in arms:
+        cmp = compare(best_runs, tasks, base_k, arm.k, arm.gate)
+        summary["comparisons_best_on_validation"][arm.key] = cmp
+        lines += [f"### Best on validation: SmolVLA vs {arm.label}, test starts", ""]
+        lines += [*table_markdown(cmp, tasks, arm.label), "", *_verdict_lines(cmp, base_k, arm), ""]
     return lines
 
 
@@ -453,7 +500,12 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
         for run in runs:
             if run["k"]:
                 shown = ", ".join(f"step {step}: {g:.5f}" for step, g in checkpoint_gates(run["train"]).items())
-                lines.append(f"- {policy_name(run['k'])}, seed {run['seed']}: {shown}")
+                lines.append(f"- {run_arm(run).label}, seed {run['seed']}: {shown}")
+        if any(run_arm(run).gate == "query" for run in runs):
+            lines.append(
+                "- the query gate's value is the mean over layers of sigmoid(b_l): the gate of a token whose "
+                "w_l . x_i is 0 (each token's own gate is sigmoid(w_l . x_i + b_l); docs/gates.md)"
+            )
         lines.append("")
     return lines
 
@@ -494,16 +546,17 @@ def _write_files(s, runs: list[dict], folder: Path, command: str, data: Path, su
 def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
     """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json."""
     folder.mkdir(parents=True, exist_ok=True)
-    base_k, others = 0, [k for k in s.registers if k != 0]
-    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s)
+    base_k, others = 0, [arm for arm in s.arms() if arm.k]
+    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s) + _gate_lines(s)
     summary: dict = {"settings": asdict(s), "wall_s": wall_s, "comparisons": {}}
-    for k in others:
-        cmp, section = _comparison_section(suite, runs, base_k, k, folder)
-        summary["comparisons"][str(k)] = cmp
+    comparisons = {}
+    for arm in others:
+        comparisons[arm], section = _comparison_section(suite, runs, base_k, arm, folder)
+        summary["comparisons"][arm.key] = comparisons[arm]
         lines += section
     if len(others) > 1:
-        lines += ablation_section(summary["comparisons"], suite.tasks(), folder)
-    lines += _checkpoint_section(suite, runs, base_k, folder, summary)
+        lines += ablation_section(comparisons, suite.tasks(), folder)
+    lines += _checkpoint_section(suite, runs, base_k, others, folder, summary)
     lines += _training_section(s, runs, folder)
     lines += _paper_scale_lines(s, suite)
     lines += _write_files(s, runs, folder, command, data, summary)
