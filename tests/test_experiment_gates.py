@@ -126,13 +126,11 @@ def test_arm_folders_reuse_and_resume(tmp_path, fake_train):
 
 # ------------------------------------------------------------------------------------------ the report
 def _log(path: Path, gate: bool) -> str:
-    path.write_text(
-        "".join(
-            f"INFO step:{i} smpl:{i} loss:{1 / (i + 1):.3f}" + (f" register_gate:{0.5 + 0.01 * i:.3f}" if gate else "")
-            + "\n"
-            for i in range(4)
-        )
-    )  # fmt: skip
+    """A lerobot-train log of 4 steps; with the gate's value where the arm has registers."""
+    lines = [f"INFO step:{i} smpl:{i} loss:{1 / (i + 1):.3f}" for i in range(4)]
+    if gate:
+        lines = [f"{line} register_gate:{0.5 + 0.01 * i:.3f}" for i, line in enumerate(lines)]
+    path.write_text("\n".join(lines) + "\n")
     return str(path)
 
 
