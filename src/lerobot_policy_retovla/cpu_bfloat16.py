@@ -33,5 +33,5 @@ def slow_bfloat16_message(module: nn.Module, device: torch.device | str) -> str 
         f"of the action expert in bfloat16) and this CPU ({torch.backends.cpu.get_cpu_capability()}) has no "
         "bfloat16 instructions (AVX512-BF16 or AMX), so inference is far slower than in float32 (about 22 s per "
         "chunk against a few seconds at the full shape on a 2-core AVX2 machine). Cast it first: "
-        "`policy.float()` (exact: the bfloat16 values are kept), or `--float32` on retovla evaluate/serve."
+        "`policy.float()` (exact: the bfloat16 values are kept), or `retovla evaluate --float32`."
     )
