@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..demos import image_features
 from .env import TRAIN_SEED_BASE, make_env, max_steps, task_suite
 from .expert import PickPlaceExpert, UnsupportedTaskError
 
@@ -60,9 +61,8 @@ class LiberoGenerationReport:
 
 
 def dataset_features(image_size: int) -> dict:
-    image = {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
     return {
-        **{key: dict(image) for key in IMAGE_KEYS},
+        **image_features(IMAGE_KEYS, image_size),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
         "action": {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
     }

@@ -12,10 +12,12 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from ..demos import check_request, expert_episode, image_features, record_successes
 from .env import TRAIN_SEED_BASE, VALIDATION_SEED_BASE, EnvSettings, camera_keys, make_env
 
 FPS = 80  # LeRobot's Meta-World env config
@@ -34,17 +36,14 @@ class GenerationReport:
 
 
 def dataset_features(settings: EnvSettings) -> dict:
-    size = settings.image_size
-    feats = {
-        key: {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
-        for key in camera_keys(tuple(settings.cameras))
-    }
+    """LeRobot features of the demos: each camera's (size, size, 3) image, the state (4) and the action (4)."""
+    feats = image_features(camera_keys(tuple(settings.cameras)), settings.image_size)
     feats["observation.state"] = {"dtype": "float32", "shape": (4,), "names": ["hand_x", "hand_y", "hand_z", "gripper"]}
     feats["action"] = {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]}
     return feats
 
 
-def _frame(obs: dict, settings: EnvSettings, action: np.ndarray, task: str) -> dict:
+def _frame(obs: dict, action: np.ndarray, task: str, settings: EnvSettings) -> dict:
     pixels = obs["pixels"]
     images = [pixels] if len(settings.cameras) == 1 else [pixels[c] for c in settings.cameras]
     frame = dict(zip(camera_keys(tuple(settings.cameras)), images, strict=True))
@@ -52,6 +51,12 @@ def _frame(obs: dict, settings: EnvSettings, action: np.ndarray, task: str) -> d
     frame["action"] = action.astype(np.float32)
     frame["task"] = task
     return frame
+
+
+def record_episode(env, seed: int, settings: EnvSettings, action_noise: float) -> tuple[list[dict], bool]:
+    """One expert episode from `seed` (its noise from `default_rng(seed)`): its frames and whether it succeeded."""
+    rng = np.random.default_rng(seed)
+    return expert_episode(env, seed, rng, settings.episode_length, action_noise, partial(_frame, settings=settings))
 
 
 def generate_dataset(
@@ -68,11 +73,7 @@ def generate_dataset(
     from tqdm import tqdm
 
     settings = settings or EnvSettings()
-    if episodes < 1 or 2 * episodes > VALIDATION_SEED_BASE - TRAIN_SEED_BASE:
-        most = (VALIDATION_SEED_BASE - TRAIN_SEED_BASE) // 2
-        raise ValueError(f"episodes must be between 1 and {most}; got {episodes}.")
-    if Path(root).exists():
-        raise FileExistsError(f"{root} exists; choose a new folder (nothing there was changed).")
+    check_request(root, episodes, TRAIN_SEED_BASE, VALIDATION_SEED_BASE)
     started = time.perf_counter()
     ds = LeRobotDataset.create(
         repo_id, fps=FPS, features=dataset_features(settings), root=root, use_videos=False, robot_type="sawyer"
@@ -81,29 +82,8 @@ def generate_dataset(
     bar = tqdm(total=episodes * len(tasks), desc="expert episodes", unit="ep", disable=not progress)
     for task in tasks:
         env = make_env(task, settings)
-        kept, attempts, frames = [], 0, 0
-        seed = TRAIN_SEED_BASE
-        while len(kept) < episodes and attempts < 2 * episodes:
-            rng = np.random.default_rng(seed)
-            obs, _ = env.reset(seed=seed)
-            buffer, success = [], False
-            for _ in range(settings.episode_length):
-                action = env.expert_action()
-                buffer.append(_frame(obs, settings, action, env.task_description))
-                noisy = np.clip(action + rng.normal(0.0, action_noise, size=4), -1.0, 1.0)
-                obs, _, terminated, truncated, info = env.step(noisy.astype(np.float32))
-                if info.get("is_success") or terminated or truncated:
-                    success = bool(info.get("is_success"))
-                    break
-            attempts += 1
-            if success:
-                for frame in buffer:
-                    ds.add_frame(frame)
-                ds.save_episode()
-                kept.append(seed)
-                frames += len(buffer)
-                bar.update(1)
-            seed += 1
+        record = partial(record_episode, env, settings=settings, action_noise=action_noise)
+        kept, attempts, frames = record_successes(ds, record, episodes, TRAIN_SEED_BASE, bar)
         env.close()
         if not kept:
             raise RuntimeError(

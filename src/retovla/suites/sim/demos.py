@@ -14,23 +14,19 @@ frame's task.
 from __future__ import annotations
 
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from ..demos import check_request, expert_episode, image_features, record_successes
 from .control import ACTION_DIM, ACTION_NAMES
 from .env import FPS, STATE_DIM, STATE_NAMES, TRAIN_SEED_BASE, VALIDATION_SEED_BASE, SimEnv
 
 
 def dataset_features(cameras: tuple[str, ...], image_size: int) -> dict:
-    feats = {
-        f"observation.images.{cam}": {
-            "dtype": "image",
-            "shape": (image_size, image_size, 3),
-            "names": ["height", "width", "channels"],
-        }
-        for cam in cameras
-    }
+    """LeRobot features of the demos: each camera's (size, size, 3) image, the state (6) and the action (5)."""
+    feats = image_features([f"observation.images.{cam}" for cam in cameras], image_size)
     feats["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
     feats["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
     return feats
@@ -47,17 +43,7 @@ def frame(obs: dict, action: np.ndarray, task: str) -> dict:
 def record_episode(env: SimEnv, seed: int, action_noise: float) -> tuple[list[dict], bool]:
     """One expert episode from `seed`: its frames and whether the task's predicate said success."""
     rng = np.random.default_rng([seed, 7])  # the noise stream: not the layout's stream of this seed
-    obs, _ = env.reset(seed=seed)
-    frames, success = [], False
-    for _ in range(env._max_episode_steps):
-        action = env.expert_action()
-        frames.append(frame(obs, action, env.task_description))
-        noisy = np.clip(action + rng.normal(0.0, action_noise, size=ACTION_DIM), -1.0, 1.0)
-        obs, _, terminated, truncated, info = env.step(noisy.astype(np.float32))
-        if terminated or truncated:
-            success = bool(info["is_success"])
-            break
-    return frames, success
+    return expert_episode(env, seed, rng, env._max_episode_steps, action_noise, frame)
 
 
 def generate_dataset(
@@ -73,11 +59,7 @@ def generate_dataset(
     from lerobot.datasets import LeRobotDataset
     from tqdm import tqdm
 
-    if episodes < 1 or 2 * episodes > VALIDATION_SEED_BASE - TRAIN_SEED_BASE:
-        most = (VALIDATION_SEED_BASE - TRAIN_SEED_BASE) // 2
-        raise ValueError(f"episodes must be between 1 and {most}; got {episodes}.")
-    if Path(root).exists():
-        raise FileExistsError(f"{root} exists; choose a new folder (nothing there was changed).")
+    check_request(root, episodes, TRAIN_SEED_BASE, VALIDATION_SEED_BASE)
     envs = {task: SimEnv(**kwargs) for task, kwargs in env_kwargs.items()}
     shapes = {(env.observed_cameras, env.image_size) for env in envs.values()}
     if len(shapes) != 1:
@@ -91,19 +73,9 @@ def generate_dataset(
     bar = tqdm(total=episodes * len(envs), desc="expert episodes", unit="ep", disable=not progress)
     try:
         for task, env in envs.items():
-            kept, attempts, frame_count, task_started = [], 0, 0, time.perf_counter()
-            seed = TRAIN_SEED_BASE
-            while len(kept) < episodes and attempts < 2 * episodes:
-                frames, success = record_episode(env, seed, action_noise)
-                attempts += 1
-                if success:
-                    for f in frames:
-                        ds.add_frame(f)
-                    ds.save_episode()
-                    kept.append(seed)
-                    frame_count += len(frames)
-                    bar.update(1)
-                seed += 1
+            task_started = time.perf_counter()
+            record = partial(record_episode, env, action_noise=action_noise)
+            kept, attempts, frame_count = record_successes(ds, record, episodes, TRAIN_SEED_BASE, bar)
             if not kept:
                 raise RuntimeError(
                     f"The scripted expert solved none of {attempts} episodes of {task} within "

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..demos import image_features
+
 STATE_DIM = 4  # hand x, hand y, 0, 0
 ACTION_DIM = 4  # dx, dy, 0, gripper
 TASK = "reach the red square"
@@ -26,14 +28,7 @@ def sample_target(rng: np.random.Generator) -> np.ndarray:
 
 def features(image_size: int, cameras: tuple[str, ...]) -> dict:
     """LeRobot feature spec of the toy dataset."""
-    feats = {
-        f"observation.images.{cam}": {
-            "dtype": "image",
-            "shape": (image_size, image_size, 3),
-            "names": ["height", "width", "channels"],
-        }
-        for cam in cameras
-    }
+    feats = image_features([f"observation.images.{cam}" for cam in cameras], image_size)
     feats["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
     feats["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
     return feats
