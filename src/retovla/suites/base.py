@@ -26,6 +26,7 @@ import dataclasses
 import hashlib
 import json
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,6 +93,26 @@ def spec_key(payload: dict) -> str:
     return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+class OpenEnvs:
+    """The vector envs a suite keeps open between batches: those of one key at a time (task, count, settings),
+    made again (the others closed first) when a batch needs another key."""
+
+    def __init__(self) -> None:
+        self._envs: dict = {}
+
+    def get(self, key, make: Callable[[], object]):
+        """The open envs of `key`, or those `make()` builds after closing the open ones."""
+        if key not in self._envs:
+            self.close()
+            self._envs[key] = make()
+        return self._envs[key]
+
+    def close(self) -> None:
+        for vec in self._envs.values():
+            vec.close()
+        self._envs.clear()
+
+
 class Suite(ABC):
     """A benchmark behind the contract. `name` is the registry key; `selection` picks its tasks (for
     example a Meta-World suite name, or a LIBERO suite); `options` holds the suite's own settings."""
@@ -142,6 +163,18 @@ class Suite(ABC):
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """The `batch.count` episodes of one batch (`episode(...)` records, in start order). The policy's
         sampling noise is seeded with `batch.start` first, so the batch does not depend on earlier ones."""
+
+    def seeded_rollouts(self, policy, preprocessor, postprocessor, vec, batch: Batch, run: EvalRun) -> list[dict]:
+        """`batch` on the envs `vec` in one LeRobot `eval_policy` call (`retovla.evaluation.eval_batch`: env j
+        from seed `batch.start + j`), saving the task's first `run.videos` episodes under
+        `<run.videos_dir or videos>/<task>/start<start>`; `episode` records with the seed and sum_reward."""
+        from ..evaluation import eval_batch
+
+        index = batch.start - self.first_start(run)  # this batch's first episode within its task
+        videos = min(batch.count, max(0, run.videos - index))
+        videos_dir = None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
+        done = eval_batch(policy, preprocessor, postprocessor, vec, batch.start, None, videos, videos_dir)
+        return [episode(batch.task, e["seed"], e["success"], sum_reward=float(e["sum_reward"])) for e in done]
 
     @abstractmethod
     def protocol(self, policy, run: EvalRun) -> dict:

@@ -13,7 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..base import Batch, DataBudget, EvalRun, Suite, episode
+from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, episode
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class LiberoSuite(Suite):
         bad = [t for t in self.task_ids or [] if not 0 <= t < 10]
         if bad:
             raise ValueError(f"task ids {bad} are not in {self.selection} (0..9).")
-        self._envs: dict = {}  # open vector envs of the batch being evaluated
+        self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
 
     def tasks(self) -> list[str]:
         ids = self.task_ids if self.task_ids is not None else range(10)
@@ -93,12 +93,10 @@ class LiberoSuite(Suite):
             check_init_states(self.first_start(run), run.episodes)
         task_id = int(batch.task.rpartition("/")[2])
         key = (task_id, batch.count, *self._horizon(policy, run), fixed)
-        if key not in self._envs:
-            self.close()
-            fast = self.options.fast_render
-            self._envs[key] = vector_env(self.selection, task_id, batch.count, key[2], fast, key[3], fixed)
+        fast = self.options.fast_render
+        vec = self._envs.get(key, lambda: vector_env(self.selection, task_id, batch.count, key[2], fast, key[3], fixed))
         processors = LiberoEnvConfig(task=self.selection).get_env_processors()
-        done = rollout_batch(policy, preprocessor, postprocessor, self._envs[key], batch.start, processors)
+        done = rollout_batch(policy, preprocessor, postprocessor, vec, batch.start, processors)
         return [episode(batch.task, state, won, task_id=task_id) for state, won in done]
 
     def protocol(self, policy, run: EvalRun) -> dict:
@@ -123,9 +121,7 @@ class LiberoSuite(Suite):
         }
 
     def close(self) -> None:
-        for vec in self._envs.values():
-            vec.close()
-        self._envs.clear()
+        self._envs.close()
 
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
         first = self.first_start(run)

@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..base import Batch, DataBudget, EvalRun, Suite, episode, names
+from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
 from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
 
@@ -39,7 +39,7 @@ class MetaWorldSuite(Suite):
 
         super().__init__(selection or "spatial", options, tasks)
         self._tasks = list(suite_tasks(tasks or self.selection))
-        self._envs: dict = {}  # open vector envs of the batch being evaluated
+        self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
 
     def tasks(self) -> list[str]:
         return list(self._tasks)
@@ -72,22 +72,13 @@ class MetaWorldSuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task (kept open for the next batch of that size)."""
-        from ...evaluation import eval_batch
-        from .evaluation import ScriptedExpertPolicy, vector_env
+        from .evaluation import bind_expert, vector_env
 
         settings = self._settings(policy, run)
         key = (batch.task, batch.count, dataclasses.astuple(settings))
-        if key not in self._envs:
-            self.close()
-            self._envs[key] = vector_env(batch.task, batch.count, settings)
-        index = batch.start - self.first_start(run)  # this batch's first episode within its task
-        videos = min(batch.count, max(0, run.videos - index))
-        videos_dir = None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
-        vec = self._envs[key]
-        if isinstance(policy, ScriptedExpertPolicy):
-            policy.envs = list(vec.envs)  # it reads the true object positions from these envs
-        done = eval_batch(policy, preprocessor, postprocessor, vec, batch.start, None, videos, videos_dir)
-        return [episode(batch.task, e["seed"], e["success"], sum_reward=float(e["sum_reward"])) for e in done]
+        vec = self._envs.get(key, lambda: vector_env(batch.task, batch.count, settings))
+        bind_expert(policy, vec)  # the scripted expert reads the true object positions from these envs
+        return self.seeded_rollouts(policy, preprocessor, postprocessor, vec, batch, run)
 
     def protocol(self, policy, run: EvalRun) -> dict:
         settings = dataclasses.asdict(self._settings(policy, run))
@@ -95,9 +86,7 @@ class MetaWorldSuite(Suite):
         return {"env_seeds": f"{start} + i", "episodes_per_task": run.episodes, "batch_size": run.batch_size} | settings
 
     def close(self) -> None:
-        for vec in self._envs.values():
-            vec.close()
-        self._envs.clear()
+        self._envs.close()
 
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
         start = "1,000,000 + i" if run.start is None else f"{run.start:,} + i"

@@ -9,72 +9,20 @@ noise is seeded with `start`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
-import torch
-from lerobot.configs import PreTrainedConfig
-from lerobot.policies.pretrained import PreTrainedPolicy
-
+from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert
 from .env import EnvSettings, make_env
 
-
-@dataclass
-class ScriptedExpertConfig(PreTrainedConfig):
-    """Config of `ScriptedExpertPolicy` (not registered as a policy type: it cannot be trained)."""
-
-    device: str | None = "cpu"
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self):
-        raise NotImplementedError("the scripted expert is not trained")
-
-    def get_scheduler_preset(self) -> None:
-        return None
-
-    def validate_features(self) -> None:
-        pass
+__all__ = ["ScriptedExpertConfig", "ScriptedExpertPolicy", "bind_expert", "settings_for_policy", "vector_env"]
 
 
-class ScriptedExpertPolicy(PreTrainedPolicy):
+class ScriptedExpertPolicy(ExpertPolicy):
     """Meta-World's scripted experts behind LeRobot's policy interface, to check the harness itself.
 
     It reads the true object positions from the environments it is bound to (never from the
     observation), so it measures what the evaluation loop reports for a known-good controller.
     """
 
-    config_class = ScriptedExpertConfig
     name = "metaworld_scripted_expert"
-
-    def __init__(self, config: ScriptedExpertConfig | None = None):
-        super().__init__(config or ScriptedExpertConfig())
-        self.envs: list = []
-
-    def reset(self) -> None:
-        pass
-
-    def get_optim_params(self) -> dict:
-        return {}
-
-    def forward(self, batch):
-        raise NotImplementedError("the scripted expert is not trained")
-
-    def predict_action_chunk(self, batch, **kwargs) -> torch.Tensor:
-        return self.select_action(batch)[:, None]
-
-    def select_action(self, batch, **kwargs) -> torch.Tensor:
-        return torch.from_numpy(np.stack([env.expert_action() for env in self.envs]))
 
 
 def settings_for_policy(policy, episode_length: int = 200) -> EnvSettings:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, Suite, episode, names
+from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
 from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
 
@@ -58,7 +58,7 @@ class SimSuite(Suite):
         else:
             self.cameras = tuple(c for c in CAMERAS if any(c in s.cameras for s in specs))
         self._lengths = {s.name: self.options.episode_length or s.episode_length for s in specs}
-        self._envs: dict = {}
+        self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
 
     def tasks(self) -> list[str]:
         return list(self._tasks)
@@ -103,21 +103,13 @@ class SimSuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task (kept open for the next batch of that size)."""
-        from ...evaluation import eval_batch
         from .evaluation import bind_expert, vector_env
 
         kwargs = self.env_kwargs(batch.task, self._image_size(policy, run), run.episode_length)
         key = (batch.count, tuple(sorted((k, str(v)) for k, v in kwargs.items())))
-        if key not in self._envs:
-            self.close()
-            self._envs[key] = vector_env(batch.count, **kwargs)
-        vec = self._envs[key]
+        vec = self._envs.get(key, lambda: vector_env(batch.count, **kwargs))
         bind_expert(policy, vec)
-        index = batch.start - self.first_start(run)  # this batch's first episode within its task
-        videos = min(batch.count, max(0, run.videos - index))
-        videos_dir = None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
-        done = eval_batch(policy, preprocessor, postprocessor, vec, batch.start, None, videos, videos_dir)
-        return [episode(batch.task, e["seed"], e["success"], sum_reward=float(e["sum_reward"])) for e in done]
+        return self.seeded_rollouts(policy, preprocessor, postprocessor, vec, batch, run)
 
     def protocol(self, policy, run: EvalRun) -> dict:
         start = self.first_start(run)
@@ -134,9 +126,7 @@ class SimSuite(Suite):
         }
 
     def close(self) -> None:
-        for vec in self._envs.values():
-            vec.close()
-        self._envs.clear()
+        self._envs.close()
 
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
         start = self.first_start(run)

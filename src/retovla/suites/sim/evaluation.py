@@ -10,40 +10,25 @@ from __future__ import annotations
 
 from functools import partial
 
-import numpy as np
-import torch
-from lerobot.policies.pretrained import PreTrainedPolicy
+from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert  # one config for every scripted expert
 
-from ..metaworld.evaluation import ScriptedExpertConfig  # one config for every scripted expert
+__all__ = [
+    "ScriptedExpertConfig",
+    "SimExpertPolicy",
+    "bind_expert",
+    "check_policy_cameras",
+    "policy_image_size",
+    "vector_env",
+]
 
 
-class SimExpertPolicy(PreTrainedPolicy):
+class SimExpertPolicy(ExpertPolicy):
     """The tasks' scripted experts behind LeRobot's policy interface, to check the evaluation harness.
 
     It reads object poses from the envs it is bound to (`envs`, set by the suite for each batch), never
     from the observation, so it measures what the harness reports for a known-good controller."""
 
-    config_class = ScriptedExpertConfig
     name = "sim_scripted_expert"
-
-    def __init__(self, config: ScriptedExpertConfig | None = None):
-        super().__init__(config or ScriptedExpertConfig())
-        self.envs: list = []
-
-    def reset(self) -> None:
-        pass
-
-    def get_optim_params(self) -> dict:
-        return {}
-
-    def forward(self, batch):
-        raise NotImplementedError("the scripted expert is not trained")
-
-    def predict_action_chunk(self, batch, **kwargs) -> torch.Tensor:
-        return self.select_action(batch)[:, None]
-
-    def select_action(self, batch, **kwargs) -> torch.Tensor:
-        return torch.from_numpy(np.stack([env.expert_action() for env in self.envs]))
 
 
 def policy_image_size(policy) -> int:
@@ -70,9 +55,3 @@ def vector_env(count: int, **env_kwargs):
     from .env import SimEnv
 
     return lerobot_vector_env([partial(SimEnv, **env_kwargs) for _ in range(count)])
-
-
-def bind_expert(policy, vec) -> None:
-    """Point the scripted expert at the envs of this batch (under LeRobot's wrappers)."""
-    if isinstance(policy, SimExpertPolicy):
-        policy.envs = [env.unwrapped for env in vec.envs]
