@@ -34,6 +34,16 @@ def identity_processors():
     return identity_pipeline(), post
 
 
+def check_checkpoint_folder(checkpoint: str | Path, or_else: str = "") -> None:
+    """FileNotFoundError, naming the fix, unless `checkpoint` is a folder with a config.json (`or_else`: another
+    accepted value to name in the message, such as ", or 'expert'")."""
+    if not (Path(checkpoint) / "config.json").is_file():
+        raise FileNotFoundError(
+            f"{checkpoint} is not a policy checkpoint folder (no config.json); pass a folder such as "
+            f"outputs/train/<run>/checkpoints/last/pretrained_model{or_else}."
+        )
+
+
 def load_checkpoint(
     checkpoint: str | Path, n_action_steps: int | None = None, device: str = "cpu", float32: bool = False
 ):
@@ -45,11 +55,7 @@ def load_checkpoint(
 
     register_third_party_plugins()  # as lerobot-eval does: plugin policy types (retovla) register themselves
     checkpoint = Path(checkpoint)
-    if not (checkpoint / "config.json").is_file():
-        raise FileNotFoundError(
-            f"{checkpoint} is not a policy checkpoint folder (no config.json); pass a folder such as "
-            "outputs/train/<run>/checkpoints/last/pretrained_model."
-        )
+    check_checkpoint_folder(checkpoint)
     cfg = PreTrainedConfig.from_pretrained(checkpoint)
     cfg.device = device
     cfg.pretrained_path = checkpoint
@@ -83,11 +89,8 @@ class PolicySource:
     def check(self) -> None:
         """Fail here, with the fix, rather than in a worker process."""
         config = Path(self.checkpoint) / "config.json"
-        if self.checkpoint != "expert" and not config.is_file():
-            raise FileNotFoundError(
-                f"{self.checkpoint} is not a policy checkpoint folder (no config.json); pass a folder such as "
-                "outputs/train/<run>/checkpoints/last/pretrained_model, or 'expert'."
-            )
+        if self.checkpoint != "expert":
+            check_checkpoint_folder(self.checkpoint, or_else=", or 'expert'")
         if self.register_noise and (self.checkpoint == "expert" or _registers(config) == 0):
             raise ValueError("--register-noise needs a RetoVLA checkpoint with registers (K > 0).")
 

@@ -34,13 +34,11 @@ def load_for_export(checkpoint: str | Path):
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
+    from .evaluation import check_checkpoint_folder
+
     register_third_party_plugins()  # the retovla policy type and its processor steps
     checkpoint = Path(checkpoint)
-    if not (checkpoint / "config.json").is_file():
-        raise FileNotFoundError(
-            f"{checkpoint} is not a policy checkpoint folder (no config.json); pass a folder such as "
-            "outputs/train/<run>/checkpoints/last/pretrained_model."
-        )
+    check_checkpoint_folder(checkpoint)
     config = PreTrainedConfig.from_pretrained(checkpoint)
     if config.type not in ("retovla", "smolvla"):
         raise ValueError(f"{checkpoint}: a {config.type!r} checkpoint; export takes retovla and smolvla ones")
