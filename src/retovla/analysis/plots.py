@@ -45,10 +45,7 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
     ax.set_ylim(0, 1.05)
     ax.set_title(f"Attention mass (M_reg {result['masses']['M_reg']:.3f}, M_img {result['masses']['M_img']:.3f})")
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    written.append(folder / "masses.png")
-    fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
+    written.append(_save(fig, folder / "masses.png", plt))
 
     if "gate_sweep_action_delta" in result:
         written.append(_plot_gate(result, folder, plt))
@@ -66,10 +63,7 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
         ax.set_ylabel("attention mass (mean ± std over episodes)")
         ax.set_title("Attention mass by episode outcome")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        written.append(folder / "outcome.png")
-        fig.savefig(written[-1], dpi=120)
-        plt.close(fig)
+        written.append(_save(fig, folder / "outcome.png", plt))
     if images:
         written += _plot_maps(result, images, folder, plt, np)
     if "comparison" in result:
@@ -95,8 +89,13 @@ def _plot_gate(result: dict, folder: Path, plt) -> Path:
     ax.set_title(f"Gate sweep (||v_t|| at t = {t:g}: {at_t['velocity_norm']:.2f})", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = folder / "gate_sweep.png"
+    return _save(fig, folder / "gate_sweep.png", plt)
+
+
+def _save(fig, path: Path, plt, tight: bool = True) -> Path:
+    """Write `fig` to `path` at 120 dpi (laid out tight first, unless `tight` is False), close it, return `path`."""
+    if tight:
+        fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -160,10 +159,7 @@ def _plot_maps(result: dict, images: dict, folder: Path, plt, np) -> list[Path]:
             row[3].text(0.5, 0.5, "no patch gained attention", ha="center", transform=row[3].transAxes)
     frames = result["frames"]
     fig.suptitle(f"Mean spatial attention over {frames} frames, drawn over frame 0", fontsize=10)
-    path = folder / "maps.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [_save(fig, folder / "maps.png", plt, tight=False)]
 
 
 def _plot_delta(result: dict, folder: Path, plt, np) -> Path:
@@ -199,11 +195,7 @@ def _plot_delta(result: dict, folder: Path, plt, np) -> Path:
         ax.set_ylabel("episodes")
         ax.set_title(f"{name} ({len(raw)} episodes)", fontsize=9)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = folder / "delta_m_img.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, folder / "delta_m_img.png", plt)
 
 
 def _plot_noise(noise: dict, folder: Path, plt) -> Path:
@@ -218,8 +210,4 @@ def _plot_noise(noise: dict, folder: Path, plt) -> Path:
     ax.set_title(
         f"Closed loop, {noise['episodes']} paired episodes (McNemar p {noise['mcnemar']['pvalue']:.3f})", fontsize=9
     )
-    fig.tight_layout()
-    path = folder / "noise_success.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, folder / "noise_success.png", plt)
