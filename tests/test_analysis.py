@@ -179,6 +179,10 @@ def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
         assert ep["M_reg"] + ep["M_img"] + ep["M_rest"] == pytest.approx(1.0, abs=1e-5) and ep["M_reg"] > 0
     assert result["by_outcome"]["failure"]["episodes"] == 2  # 8 steps: an untrained policy cannot succeed
     assert "reset" not in vars(policy)  # the episode marker is removed again
+    trace = result["gate_trace"]  # the scalar gate per chunk, with Meta-World's gripper-object distance
+    assert trace["mode"] == "scalar" and trace["distance_available"]
+    assert [[c["step"] for c in e["chunks"]] for e in trace["episodes"]] == [[0, CHUNK]] * 2
+    assert all(0 < c["distance"] < 1 for e in trace["episodes"] for c in e["chunks"])
 
 
 def test_analysis_plots(tiny_vlm, tmp_path):
@@ -349,3 +353,126 @@ def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
     text = write_analysis_report(result, plot_analysis(result, tmp_path), tmp_path).read_text()
     assert "mean over t ∈ {0.8}" in text and "Which supports the paper's reading" in text
     assert "Renormalised ΔM_img" in text and f"the {ACTION_DIM} action dimensions" in text
+
+
+class _StepSuite:
+    """A suite stand-in for the gate trace: 2 episodes of 8 select_action calls on tiny preprocessed
+    observations, a made-up gripper-object distance per step, and the hidden states the query gate saw
+    during each call (`seen`, grouped by call) to recompute the gate from the module directly."""
+
+    steps = 8
+
+    def __init__(self, policy):
+        self.step, self.calls, self.seen = 0, [], []
+        gate = policy.model.register_injection.gate
+        original = gate.log
+
+        def log(layer, hidden):  # x_i of every flow step and injected layer, as the gate receives them
+            self.seen.append((layer, hidden.detach().clone()))
+            return original(layer, hidden)
+
+        gate.log = log
+
+    def gripper_object_distances(self):
+        return [0.5 - 0.01 * self.step]
+
+    def evaluate(self, policy, preprocessor, postprocessor, run):
+        episodes = []
+        for e in range(2):
+            policy.reset()
+            for step in range(self.steps):
+                self.step, before = step, len(self.seen)
+                policy.select_action(make_batch(batch_size=1, seed=10 * e + step, with_action=False))
+                self.calls.append(self.seen[before:])
+            episodes.append({"task": "fake", "start": e, "success": False, "extra": {}})
+        return {"episodes": episodes}
+
+
+def _traced(policy):
+    from retovla.analysis.run import rollout_masses
+    from retovla.suites import EvalRun
+
+    policy.eval()
+    suite = _StepSuite(policy)
+    return suite, rollout_masses(policy, None, None, suite, EvalRun(episodes=2))
+
+
+def test_gate_trace_records_the_query_gate_of_each_chunk(tiny_vlm):
+    policy = make_policy(tiny_vlm, register_gate="query", register_layers="all")
+    gate = policy.model.register_injection.gate
+    with torch.no_grad():
+        for proj in gate.proj.values():  # a gate that differs per token (w_l = 0 at init)
+            proj.weight.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(1))
+    suite, result = _traced(policy)
+    trace = result["gate_trace"]
+    assert trace["mode"] == "query" and not trace["constant"] and trace["distance_available"]
+    assert "select_action" not in vars(policy)  # the tracer is removed again
+    chunk_calls = [c for c in suite.calls if c]  # the calls that predicted a chunk: steps 0 and 6 of each episode
+    chunks = [c for e in trace["episodes"] for c in e["chunks"]]
+    assert [c["step"] for c in chunks] == [0, CHUNK] * 2 and len(chunk_calls) == 4
+    assert [c["distance"] for c in chunks] == pytest.approx([0.5, 0.5 - 0.01 * CHUNK] * 2)
+    spread = []
+    for chunk, calls in zip(chunks, chunk_calls, strict=True):
+        assert set(chunk["layers"]) == set(trace["layers"]) and len(trace["layers"]) > 1
+        for layer in trace["layers"]:
+            proj = gate.proj[str(layer)]
+            # s_i^l = sigmoid(w_l . x_i + b_l) from the module's weights, every flow step
+            with torch.no_grad():
+                s = torch.stack([torch.sigmoid(h[0] @ proj.weight[0] + proj.bias) for i, h in calls if i == layer])
+            assert s.shape == (policy.config.num_steps, CHUNK)
+            got, want = chunk["layers"][layer], [s.mean().item(), s.min().item(), s.max().item()]
+            assert [got["mean"], got["min"], got["max"]] == pytest.approx(want, abs=1e-6)
+            spread.append(float(s.max() - s.min()))
+    assert min(spread) > 0.01  # the tokens' gates really differ, so the reductions are tested
+    assert trace["vs_distance"]["chunks"] == 4 and len(trace["vs_distance"]["bins"]) == 4
+
+
+@pytest.mark.parametrize("mode", ["scalar", "logit"])
+def test_gate_trace_of_a_constant_gate_is_sigmoid_g(tiny_vlm, mode):
+    policy = make_policy(tiny_vlm, register_gate=mode, gate_init=0.7)
+    _, result = _traced(policy)
+    trace = result["gate_trace"]
+    expected = torch.sigmoid(torch.tensor(0.7)).item()
+    assert trace["constant"] and trace["layers"] == policy.model.register_injection.layers
+    for c in (c for e in trace["episodes"] for c in e["chunks"]):
+        values = [v for layer in c["layers"].values() for v in layer.values()] + list(c["gate"].values())
+        assert values == pytest.approx([expected] * len(values), abs=1e-6)
+    assert trace["vs_distance"]["spearman_rho"] is None  # undefined for a constant gate
+
+
+def test_gate_vs_distance_spearman_and_bins():
+    from retovla.analysis.gate_trace import gate_vs_distance
+
+    def chunk(distance, gate):
+        return {"distance": distance, "gate": {"mean": gate}, "layers": {3: {"mean": gate}}}
+
+    # the gate falls as the distance grows, except one swapped pair: rho = 1 - 6 * 2 / (6 * 35) = 0.9429, negated
+    distances, gates = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [0.9, 0.8, 0.6, 0.7, 0.5, 0.4]
+    episodes = [{"chunks": [chunk(d, g) for d, g in zip(distances, gates, strict=True)]}]
+    v = gate_vs_distance(episodes, [3], bins=3)
+    assert v["spearman_rho"] == pytest.approx(-(1 - 12 / 210)) and v["layers"][3]["spearman_rho"] == v["spearman_rho"]
+    assert [b["chunks"] for b in v["bins"]] == [2, 2, 2]
+    assert [b["gate_mean"] for b in v["bins"]] == pytest.approx([0.85, 0.65, 0.45])
+
+
+def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
+    import json
+
+    from retovla.analysis.plots import plot_analysis
+    from retovla.analysis.report import write_analysis_report
+    from retovla.analysis.run import analyze
+
+    policy = make_policy(tiny_vlm, register_gate="query")
+    with torch.no_grad():
+        next(iter(policy.model.register_injection.gate.proj.values())).weight.normal_(0.0, 0.3)
+    result = analyze(policy, make_batch(with_action=False), times=(0.5,))
+    result |= {"checkpoint": "reto", "registers": 2, "rollouts": _traced(policy)[1]}
+    saved = json.loads(json.dumps(result))["rollouts"]["gate_trace"]  # what analysis.json holds
+    assert {"mode", "layers", "constant", "distance_available", "episodes", "vs_distance"} <= set(saved)
+    assert {"chunks", "spearman_rho", "spearman_p", "layers", "bins"} <= set(saved["vs_distance"])
+    assert {"step", "distance", "gate", "layers"} <= set(saved["episodes"][0]["chunks"][0])
+    paths = plot_analysis(result, tmp_path)
+    assert {"gate_trace.png", "gate_vs_distance.png"} <= {p.name for p in paths}
+    text = write_analysis_report(result, paths, tmp_path).read_text()
+    assert "## Register gate along episodes" in text and "Spearman's rho of the gate against the distance" in text
+    assert "![gate vs distance](gate_vs_distance.png)" in text

@@ -207,3 +207,32 @@ def test_workers_and_shards_give_the_serial_episodes(checkpoint, tmp_path):
         merge_shards(shards[:1])
     with pytest.raises(ValueError, match="different evaluations"):
         merge_shards([shards[0], {**shards[1], "checkpoint": "other"}])
+
+
+def test_gripper_object_distance_is_the_envs_own():
+    """The suite's distance hook gives ||tcp_center - p_obj|| as Meta-World's reward computes tcp_to_obj, per
+    env of the open batch, along a moving arm; suites without privileged state say None."""
+    from retovla.suites.metaworld.evaluation import vector_env
+
+    suite = get_suite(f"metaworld:{TASK}")
+    assert suite.gripper_object_distances() is None  # no batch open
+    vec = suite._envs.get("batch", lambda: vector_env(TASK, 2, EnvSettings(image_size=IMG, episode_length=20)))
+    try:
+        vec.reset(seed=[EVAL_SEED_BASE, EVAL_SEED_BASE + 1])
+        seen = []
+        for _ in range(4):
+            env = vec.envs[0]._env  # Meta-World's SawyerXYZEnv
+            action = np.array([0.5, -0.5, -0.5, 0.0], dtype=np.float32)
+            own = env.compute_reward(action, vec.envs[0].last_raw_obs)[1]  # button-press's v2 tcp_to_obj
+            fingers = (env.data.site("rightEndEffector").xpos + env.data.site("leftEndEffector").xpos) / 2
+            obs_object = vec.envs[0].last_raw_obs[4:7]  # the object's position in the state vector
+            distances = suite.gripper_object_distances()
+            assert distances[0] == pytest.approx(own, abs=1e-9)
+            assert distances[0] == pytest.approx(float(np.linalg.norm(obs_object - fingers)), abs=1e-6)
+            assert distances[1] == pytest.approx(vec.envs[1].gripper_object_distance(), abs=1e-12)
+            seen.append(distances[0])
+            vec.step(np.stack([action, action]))
+        assert len(set(seen)) == 4  # the arm moves, so does the distance
+    finally:
+        suite.close()
+    assert get_suite("toy").gripper_object_distances() is None

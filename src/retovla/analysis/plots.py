@@ -1,5 +1,6 @@
 """Plots of `retovla analyze` results: masses per layer and by outcome (Fig. 4a-b), gate sweep (Fig. 4c),
-noise replacement in closed loop (Fig. 4d), spatial and difference maps (Fig. 7a-e), Delta M_img (Fig. 7f)."""
+noise replacement in closed loop (Fig. 4d), spatial and difference maps (Fig. 7a-e), Delta M_img (Fig. 7f),
+the register gate along rollouts against the gripper-object distance (issue 20)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from pathlib import Path
 
 def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) -> list[Path]:
     """Write masses.png; for RetoVLA gate_sweep.png; maps.png when `images` (camera: 3 x H x W) are given;
-    with a baseline delta_m_img.png; with rollouts outcome.png and noise_success.png. Returns the paths."""
+    with a baseline delta_m_img.png; with rollouts outcome.png and noise_success.png, and with their gate trace
+    gate_trace.png and (where the suite gives distances) gate_vs_distance.png. Returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,6 +72,11 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
         written.append(_plot_delta(result, folder, plt, np))
     if "noise_rollouts" in result:
         written.append(_plot_noise(result["noise_rollouts"], folder, plt))
+    trace = result.get("rollouts", {}).get("gate_trace")
+    if trace and any(e["chunks"] for e in trace["episodes"]):
+        written.append(_plot_gate_trace(trace, folder, plt, np))
+        if trace["distance_available"]:
+            written.append(_plot_gate_distance(trace, folder, plt, np))
     return written
 
 
@@ -211,3 +218,57 @@ def _plot_noise(noise: dict, folder: Path, plt) -> Path:
         f"Closed loop, {noise['episodes']} paired episodes (McNemar p {noise['mcnemar']['pvalue']:.3f})", fontsize=9
     )
     return _save(fig, folder / "noise_success.png", plt)
+
+
+def _plot_gate_trace(trace: dict, folder: Path, plt, np, episodes: int = 4) -> Path:
+    """gate_trace.png: for up to `episodes` rollouts spread over the list, the gate per executed chunk against
+    the step t (mean over action tokens, layers averaged; band: min to max over tokens and layers), with the
+    gripper-object distance on a second axis."""
+    shown = [trace["episodes"][i] for i in np.unique(np.linspace(0, len(trace["episodes"]) - 1, episodes).astype(int))]
+    shown = [e for e in shown if e["chunks"]]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(6.0, 2.2 * len(shown)), squeeze=False, sharex=True)
+    for ax, e in zip(axes[:, 0], shown, strict=True):
+        steps = [c["step"] for c in e["chunks"]]
+        gate = {k: [c["gate"][k] for c in e["chunks"]] for k in ("mean", "min", "max")}
+        ax.fill_between(steps, gate["min"], gate["max"], step="post", color="tab:blue", alpha=0.25, label="min-max")
+        ax.step(steps, gate["mean"], where="post", color="tab:blue", label="gate (mean over tokens)")
+        ax.set_ylabel("gate", color="tab:blue")
+        ax.set_title(f"{e['task']}, start {e['start']} ({'success' if e['success'] else 'failure'})", fontsize=8)
+        if trace["distance_available"]:
+            twin = ax.twinx()
+            twin.plot(steps, [c["distance"] for c in e["chunks"]], "o-", color="tab:red", ms=3)
+            twin.set_ylabel("gripper-object (m)", color="tab:red", fontsize=8)
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("step t at which the chunk was predicted")
+    note = ", constant per checkpoint" if trace["constant"] else ""
+    fig.suptitle(f"Register gate along episodes ({trace['mode']} gate{note})", fontsize=10)
+    return _save(fig, folder / "gate_trace.png", plt)
+
+
+def _plot_gate_distance(trace: dict, folder: Path, plt, np) -> Path:
+    """gate_vs_distance.png: every chunk's gate (mean over tokens, layers averaged) against the
+    gripper-object distance, with the mean gate per equal-count distance bin and Spearman's rho."""
+    chunks = [c for e in trace["episodes"] for c in e["chunks"]]
+    summary = trace["vs_distance"]
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    ax.scatter([c["distance"] for c in chunks], [c["gate"]["mean"] for c in chunks], s=8, alpha=0.4, label="chunk")
+    bins = summary["bins"]
+    centres = [(b["distance_min"] + b["distance_max"]) / 2 for b in bins]
+    ax.errorbar(
+        centres,
+        [b["gate_mean"] for b in bins],
+        yerr=[b["gate_std"] for b in bins],
+        fmt="s-",
+        color="k",
+        ms=4,
+        capsize=3,
+        label="bin mean ± std",
+    )
+    rho = summary["spearman_rho"]
+    said = "undefined (constant)" if rho is None else f"{rho:+.3f} (p {summary['spearman_p']:.2g})"
+    ax.set_xlabel("gripper-object distance (m)")
+    ax.set_ylabel("gate (mean over tokens)")
+    ax.set_title(f"Gate vs distance, {summary['chunks']} chunks ({trace['mode']}): Spearman {said}", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, folder / "gate_vs_distance.png", plt)

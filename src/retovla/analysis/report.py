@@ -225,6 +225,76 @@ def _noise_rollouts_section(n: dict) -> list[str]:
     ]
 
 
+def _gate_reading(trace: dict, chunks: list[dict]) -> str:
+    """What the gate trace shows, said plainly from its numbers (mode, range, Spearman)."""
+    v = trace["vs_distance"]
+    low, high = min(c["gate"]["min"] for c in chunks), max(c["gate"]["max"] for c in chunks)
+    if trace["constant"]:
+        return (
+            f"**The {trace['mode']} gate is constant per checkpoint**: sigmoid(g) = {high:.5f} for every token, "
+            "chunk and step, so it cannot open or close along an episode and has no correlation with the distance "
+            "(Spearman undefined); gate_trace.png shows the distance against a flat line."
+        )
+    spread = f"Over all tokens, layers and chunks the gate lies in [{low:.4f}, {high:.4f}]."
+    if not trace["distance_available"]:
+        return f"{spread} This suite gives no gripper-object distance, so the trace is along time only."
+    if v["spearman_rho"] is None:
+        return f"{spread} The chunks' mean gate took a single value, so Spearman's rho is undefined."
+    rho, p = v["spearman_rho"], v["spearman_p"]
+    said = f"{spread} Spearman's rho of the gate against the distance is {rho:+.3f} (p = {p:.3g}, {v['chunks']} chunks)"
+    if p >= 0.05:
+        said += ": no monotonic relation between the gate and the gripper's distance to the object at α = 0.05."
+    elif rho > 0:
+        said += (
+            ": the gate is larger far from the object and closes as the gripper approaches it, so the registers "
+            "weigh less where local precision is needed (what the paper's limitation asks of a selective gate)."
+        )
+    else:
+        said += (
+            ": the gate opens as the gripper approaches the object, so the registers weigh more near the object, "
+            "the opposite of shutting global context out for local precision."
+        )
+    return said + (
+        " The chunks of one episode are not independent (gate and distance both drift along it), so the p-value "
+        "is optimistic; the range above says how far the gate moves at all."
+    )
+
+
+def _gate_trace_section(trace: dict) -> list[str]:
+    """The gate per executed chunk along the rollouts against the gripper-object distance (issue 20)."""
+    chunks = [c for e in trace["episodes"] for c in e["chunks"]]
+    lines = [
+        "## Register gate along episodes (issue 20)",
+        "",
+        f"Gate mode `{trace['mode']}`, injected layers {trace['layers']}; {len(chunks)} executed chunks over "
+        f"{len(trace['episodes'])} held-out episodes. Per chunk: the step t at which it was predicted, the gate "
+        "its action tokens applied (query: sigmoid(w_l . x_i + b_l), mean, min and max over the tokens i and flow "
+        "steps, per injected layer l; scalar and logit: sigmoid(g)) and, where the suite gives it, the gripper's "
+        "distance to the task's object when the chunk was predicted (Meta-World: ||tcp_center - p_obj||, the "
+        "simulator's privileged state).",
+        "",
+    ]
+    if not chunks:
+        return [*lines, "No chunk was executed.", ""]
+    lines += [_gate_reading(trace, chunks), ""]
+    v = trace["vs_distance"]
+    if trace["distance_available"]:
+        if len(trace["layers"]) > 1 and not trace["constant"]:
+            per_layer = ", ".join(
+                f"{layer}: {'n/a' if r['spearman_rho'] is None else f'{r["spearman_rho"]:+.3f}'}"
+                for layer, r in v["layers"].items()
+            )
+            lines += [f"Spearman's rho per injected layer: {per_layer}.", ""]
+        lines += ["| distance (m) | chunks | gate, mean ± std |", "|---|---|---|"]
+        for b in v["bins"]:
+            lines.append(
+                f"| {b['distance_min']:.3f}-{b['distance_max']:.3f} | {b['chunks']} | "
+                f"{b['gate_mean']:.4f} ± {b['gate_std']:.4f} |"
+            )
+        lines += ["", "![gate vs distance](gate_vs_distance.png)", ""]
+    return [*lines, "![gate along episodes](gate_trace.png)", ""]
+
+
 def _top(patches: list[dict]) -> str:
     return ", ".join(f"({t['row']},{t['col']}) {t['increase']:+.4f}" for t in patches) or "none"
 
@@ -256,6 +326,8 @@ def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path
         lines += _gate_section(result)
     if "noise_rollouts" in result:
         lines += _noise_rollouts_section(result["noise_rollouts"])
+    if "gate_trace" in result.get("rollouts", {}):
+        lines += _gate_trace_section(result["rollouts"]["gate_trace"])
     if "comparison" in result:
         lines += _comparison_section(result)
     if "maps.png" in names:

@@ -7,7 +7,8 @@ attention map of every camera (Fig. 7a-b), the gate sweep's action delta for sig
 (Fig. 4d). With a baseline checkpoint: Delta M_img on the same frames, overall, per layer and per
 episode (Fig. 7f), and the difference maps with the most increased patches (Fig. 7c-e). With
 rollouts: masses per held-out episode split by outcome, paired Delta M_img per episode, and the
-closed-loop success rate with R_scene replaced by noise against without (Fig. 4d).
+closed-loop success rate with R_scene replaced by noise against without (Fig. 4d), and the register gate per
+executed chunk against the gripper's distance to the object (issue 20; gate_trace.py).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from .attention import (
     velocity,
     without_registers,
 )
+from .gate_trace import GateTracer
 from .maps import difference_maps, mean_maps, model_view
 
 # sigmoid(g) forced by the gate sweep; with register_gate="query" sigmoid(b_l), the tokens' gate offset
@@ -305,22 +307,29 @@ def analyze_checkpoint(
 
 def rollout_masses(policy, preprocessor, postprocessor, suite, run) -> dict:
     """M_reg / M_img / M_rest / M_img_renorm per closed-loop episode (held-out seeds), and their mean ± std by
-    outcome (Fig. 4a-b)."""
+    outcome (Fig. 4a-b); with registers also "gate_trace": the gate per executed chunk against the gripper's
+    distance to the object (`gate_trace.GateTracer`)."""
     import numpy as np
 
     starts: list[int] = []
-    reset = policy.reset
+    reset, tracer = policy.reset, None
 
     def marked_reset():  # LeRobot's rollout resets the policy once at the start of every episode
         starts.append(len(records))
+        if tracer is not None:
+            tracer.reset()
         reset()
 
     with capture_cross_attention(policy) as records:
         policy.reset = marked_reset
+        if policy.model.register_injection is not None:  # the gate per executed chunk (gate_trace.py)
+            tracer = GateTracer(policy, suite, records)
+            policy.select_action = tracer.wrap(policy.select_action)
         try:
             results = suite.evaluate(policy, preprocessor, postprocessor, run)
         finally:
-            del policy.reset  # back to the class's method
+            del policy.reset  # back to the class's methods
+            vars(policy).pop("select_action", None)
     if len(starts) != len(results["episodes"]):
         raise RuntimeError(f"expected one policy reset per episode; saw {len(starts)} for {len(results['episodes'])}")
     bounds = [*starts[1:], len(records)]
@@ -337,7 +346,10 @@ def rollout_masses(policy, preprocessor, postprocessor, suite, run) -> dict:
                 **{f"{m}_mean": float(np.mean([e[m] for e in group])) for m in ("M_reg", "M_img", "M_img_renorm")},
                 **{f"{m}_std": float(np.std([e[m] for e in group])) for m in ("M_reg", "M_img", "M_img_renorm")},
             }
-    return {"episodes": per_episode, "by_outcome": by_outcome}
+    out = {"episodes": per_episode, "by_outcome": by_outcome}
+    if tracer is not None:
+        out["gate_trace"] = tracer.result(results["episodes"])
+    return out
 
 
 def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict]) -> list[dict]:

@@ -8,6 +8,7 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
   Suite.evaluate(policy, pre, post, run)      every batch, in order -> {"episodes": [episode], "protocol": {...}}
   Suite.describe(data, run)                   what the report says about the benchmark (title, data, evaluation)
   Suite.extra_tables(baseline, candidate)     tables a suite adds (LIBERO: the paper's appendix format)
+  Suite.gripper_object_distances()            optional: gripper-to-object distance per env now (default None)
 
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
@@ -106,6 +107,10 @@ class OpenEnvs:
             self.close()
             self._envs[key] = make()
         return self._envs[key]
+
+    def current(self):
+        """The open vector envs (those of the batch being evaluated), or None."""
+        return next(iter(self._envs.values()), None)
 
     def close(self) -> None:
         for vec in self._envs.values():
@@ -214,6 +219,13 @@ class Suite(ABC):
         """(policy, preprocessor, postprocessor) of the suite's scripted expert behind LeRobot's policy
         interface, to check the evaluation harness itself; suites without one say so."""
         raise ValueError(f"the {self.name} suite has no scripted expert policy to evaluate.")
+
+    def gripper_object_distances(self) -> list[float] | None:
+        """The distance from the gripper to the task's object in each env of the batch being evaluated, at the
+        current step (the observation the policy is about to act on), from the simulator's privileged state;
+        None where the suite cannot say (the default). Read by the analysis's gate trace (`retovla analyze
+        --rollouts`), never by the policy."""
+        return None
 
     def extra_tables(self, baseline: list[dict], candidate: list[dict], plot: Path | None = None) -> list[str]:
         """Markdown lines of tables this suite adds to a comparison (evaluation results of each side, any of the

@@ -85,6 +85,12 @@ class MetaWorldSuite(Suite):
         start = self.first_start(run)
         return {"env_seeds": f"{start} + i", "episodes_per_task": run.episodes, "batch_size": run.batch_size} | settings
 
+    def gripper_object_distances(self) -> list[float] | None:
+        """||tcp_center - p_obj|| per env of the open batch (`FastMetaworldEnv.gripper_object_distance`); None
+        when no batch is open."""
+        vec = self._envs.current()
+        return None if vec is None else [env.unwrapped.gripper_object_distance() for env in vec.envs]
+
     def close(self) -> None:
         self._envs.close()
 

@@ -156,6 +156,14 @@ class _FastRendering:
         pixels = images[self.cameras[0]] if len(self.cameras) == 1 else images
         return {"pixels": pixels, "agent_pos": np.asarray(raw_obs[:4], dtype=np.float64)}
 
+    def gripper_object_distance(self) -> float:
+        """||tcp_center - p_obj|| (m): the gripper's centre between its fingers to the task's first object
+        (`_get_pos_objects()[:3]`: the button, drawer or door handle, the puck), as Meta-World's own rewards
+        compute `tcp_to_obj` (privileged state, for analysis only)."""
+        self._ensure_env()
+        env = self._env
+        return float(np.linalg.norm(env._get_pos_objects()[:3] - env.tcp_center))
+
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action (4,) for the current state (it reads object positions)."""
         return np.clip(self.expert_policy.get_action(self.last_raw_obs), -1.0, 1.0).astype(np.float32)
