@@ -161,6 +161,9 @@ def _analyze(args: argparse.Namespace) -> None:
         summary["delta_M_img"] = result["comparison"]["delta_M_img"]
     if "noise_rollouts" in result:
         summary["noise_rollouts"] = {k: result["noise_rollouts"][k] for k in ("clean", "noise", "mcnemar")}
+    if "gate_trace" in result.get("rollouts", {}):
+        v = result["rollouts"]["gate_trace"]["vs_distance"]
+        summary["gate_vs_distance"] = {k: v[k] for k in ("chunks", "spearman_rho", "spearman_p")}
     print(json.dumps(summary, indent=2))
     print(f"report: {Path(args.out) / 'report.md'}")
 
@@ -396,7 +399,9 @@ def _add_analyze(sub) -> None:
         "M_img) per layer and frame; the action delta ||v - v_hat|| when sigmoid(g) is swept over [0, 1] and when "
         "R_scene is replaced by Gaussian noise of matched statistics; the spatial attention map of each camera. "
         "With --baseline: Delta M_img on the same frames, per episode, and the difference maps. With --rollouts: "
-        "masses per held-out episode by outcome, and the closed-loop success with and without register noise. "
+        "masses per held-out episode by outcome, the closed-loop success with and without register noise, and the "
+        "register gate per executed chunk against the gripper's distance to the object (gate_trace.png, "
+        "gate_vs_distance.png, Spearman's rho; Meta-World gives the distance). "
         "Writes analysis.json, PNG plots and report.md to --out.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), RetoVLA or SmolVLA")
@@ -408,7 +413,8 @@ def _add_analyze(sub) -> None:
         "--rollouts",
         type=int,
         default=0,
-        help="also: N held-out episodes per task of --suite: masses by outcome, noise in closed loop (default: 0)",
+        help="also: N held-out episodes per task of --suite: masses by outcome, noise in closed loop, the gate "
+        "along episodes against the gripper-object distance (default: 0)",
     )
     p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {SUITE_HELP}")
     p.add_argument("--episode-length", type=int, default=None, help="with --rollouts: step limit (the suite's)")

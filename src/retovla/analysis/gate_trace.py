@@ -138,6 +138,7 @@ def gate_vs_distance(episodes: list[dict], layers: list[int], bins: int = 6) -> 
             "chunks": len(part),
             "distance_min": float(distance[part].min()),
             "distance_max": float(distance[part].max()),
+            "distance_mean": float(distance[part].mean()),
             "gate_mean": float(gate[part].mean()),
             "gate_std": float(gate[part].std()),
         }

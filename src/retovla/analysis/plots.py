@@ -247,25 +247,30 @@ def _plot_gate_trace(trace: dict, folder: Path, plt, np, episodes: int = 4) -> P
 
 def _plot_gate_distance(trace: dict, folder: Path, plt, np) -> Path:
     """gate_vs_distance.png: every chunk's gate (mean over tokens, layers averaged) against the
-    gripper-object distance, with the mean gate per equal-count distance bin and Spearman's rho."""
+    gripper-object distance, with the mean gate per equal-count distance bin (at the bin's mean distance,
+    its range as the x bar) and Spearman's rho."""
     chunks = [c for e in trace["episodes"] for c in e["chunks"]]
     summary = trace["vs_distance"]
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     ax.scatter([c["distance"] for c in chunks], [c["gate"]["mean"] for c in chunks], s=8, alpha=0.4, label="chunk")
     bins = summary["bins"]
-    centres = [(b["distance_min"] + b["distance_max"]) / 2 for b in bins]
+    centres = [b["distance_mean"] for b in bins]
     ax.errorbar(
         centres,
         [b["gate_mean"] for b in bins],
+        xerr=[
+            [c - b["distance_min"] for c, b in zip(centres, bins, strict=True)],
+            [b["distance_max"] - c for c, b in zip(centres, bins, strict=True)],
+        ],
         yerr=[b["gate_std"] for b in bins],
         fmt="s-",
         color="k",
         ms=4,
         capsize=3,
-        label="bin mean ± std",
+        label="bin: mean gate ± std at mean distance (range)",
     )
     rho = summary["spearman_rho"]
-    said = "undefined (constant)" if rho is None else f"{rho:+.3f} (p {summary['spearman_p']:.2g})"
+    said = "undefined" if rho is None else f"{rho:+.3f} (p {summary['spearman_p']:.2g})"
     ax.set_xlabel("gripper-object distance (m)")
     ax.set_ylabel("gate (mean over tokens)")
     ax.set_title(f"Gate vs distance, {summary['chunks']} chunks ({trace['mode']}): Spearman {said}", fontsize=9)
