@@ -184,7 +184,8 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
         ]
     )
     result = json.loads((folder / "analysis.json").read_text())
-    for png in ("masses.png", "gate_sweep.png", "outcome.png", "maps.png", "delta_m_img.png", "noise_success.png"):
+    pngs = ("masses.png", "gate_sweep.png", "outcome.png", "maps.png", "delta_m_img.png", "noise_success.png")
+    for png in (*pngs, "gate_trace.png", "gate_vs_distance.png"):
         assert (folder / png).stat().st_size > 5000, png
     text = (folder / "report.md").read_text()
     for needed in ("## Attention mass", "A closed gate is not the baseline", "-> noise", "ΔM_img", "maps.png"):
@@ -195,6 +196,9 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
         result["baseline"]["masses"]["M_img"] - result["masses"]["M_img"]
     )
     assert result["noise_rollouts"]["episodes"] == 1 and len(result["rollouts"]["paired_delta_M_img"]) == 1
+    trace = result["rollouts"]["gate_trace"]  # 10 steps: the chunks, each with Meta-World's distance
+    assert trace["distance_available"] and len(trace["episodes"][0]["chunks"]) >= 1
+    assert "The scalar gate is constant per checkpoint" in text
     # the clean rollouts are the main job's held-out episodes: same seeds, same outcomes
     evaluated = json.loads((out / "eval" / "seed0" / "k2.json").read_text())["episodes"][:1]
     assert [(e["start"], e["success"]) for e in result["rollouts"]["episodes"]] == [
