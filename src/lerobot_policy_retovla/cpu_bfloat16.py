@@ -3,9 +3,9 @@
 `load_vlm_weights=true` (every policy built on pretrained SmolVLM2 weights) leaves the VLM and most of
 the action expert in bfloat16. On a CPU without AVX512-BF16 or AMX, PyTorch runs those matmuls without
 bfloat16 hardware: on this project's AVX2 machine (AMD EPYC, 2 cores) a 2048^3 bfloat16 matmul ran at
-0.29 GFLOP/s against 85 GFLOP/s in float32, and a full-shape new chunk took about 22 s
-(docs/performance.md, "The pretrained layout"). Casting the policy to float32 keeps the weights' values
-(bfloat16 -> float32 is exact) and removes the penalty.
+0.28-0.29 GFLOP/s against 85-154 GFLOP/s in float32, and a full-shape SmolVLA chunk took 18-23 s in this
+layout against 3.2 s in float32 (docs/performance.md, "The pretrained layout"). Casting the policy to
+float32 keeps the weights' values (bfloat16 -> float32 is exact) and removes the penalty.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def slow_bfloat16_message(module: nn.Module, device: torch.device | str) -> str 
     return (
         f"{bf16 / total:.0%} of this policy's weights are bfloat16 (load_vlm_weights=true keeps the VLM and most "
         f"of the action expert in bfloat16) and this CPU ({torch.backends.cpu.get_cpu_capability()}) has no "
-        "bfloat16 instructions (AVX512-BF16 or AMX), so inference is far slower than in float32 (about 22 s per "
-        "chunk against a few seconds at the full shape on a 2-core AVX2 machine). Cast it first: "
-        "`policy.float()` (exact: the bfloat16 values are kept), or `retovla evaluate --float32`."
+        "bfloat16 instructions (AVX512-BF16 or AMX), so inference is far slower than in float32 (full shape, "
+        "2-core AVX2 machine: 18-23 s per chunk against 3.2 s). Cast it first: `policy.float()` (exact: the "
+        "bfloat16 values are kept), or `retovla evaluate --float32`."
     )
