@@ -476,3 +476,20 @@ def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
     text = write_analysis_report(result, paths, tmp_path).read_text()
     assert "## Register gate along episodes" in text and "Spearman's rho of the gate against the distance" in text
     assert "![gate vs distance](gate_vs_distance.png)" in text
+
+
+def test_reading_warns_when_the_overall_sign_is_not_the_injected_layers():
+    """A renormalised Delta M_img positive overall only through a layer without registers is not the registers'
+    doing (the default job's analysis: +0.0011 overall, +0.0026 at layer 1, -0.0005 at the injected layer 3)."""
+    from retovla.analysis.report import reading
+
+    def comparison(layer1: float, layer3: float) -> dict:
+        renorm = {"delta_M_img": (layer1 + layer3) / 2, "layers": {"1": layer1, "3": layer3}}
+        renorm |= {"wilcoxon_p": 1e-6, "episodes_positive": 32, "episodes_negative": 8}
+        return {"delta_M_img": 0.02, "wilcoxon_p": 1e-9, "renorm": renorm}
+
+    assert "which is what the paper's reading needs" in reading(comparison(0.0026, -0.0005), [3])
+    assert "But not where the registers enter" in reading(comparison(0.0026, -0.0005), [3])
+    assert "-0.0005" in reading(comparison(0.0026, -0.0005), ["3"])
+    assert "But not where the registers enter" not in reading(comparison(0.0026, 0.0004), [3])
+    assert "But not where the registers enter" not in reading(comparison(0.0026, -0.0005))

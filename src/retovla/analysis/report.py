@@ -85,9 +85,30 @@ def _direction(d: dict, alpha: float = 0.05) -> int | None:
     return 1 if d["delta_M_img"] > 0 else -1
 
 
-def reading(c: dict) -> str:
+def reading(c: dict, injected: list | None = None) -> str:
     """Which Delta M_img supports the paper's reading (a positive Delta M_img as RetoVLA 'offloading
-    broad background understanding to Register Tokens', appendix), said plainly from the numbers."""
+    broad background understanding to Register Tokens', appendix), said plainly from the numbers;
+    `injected`: the layers the registers enter, checked against the overall sign."""
+    return _reading(c) + _layer_caveat(c["renorm"], injected or [])
+
+
+def _layer_caveat(renorm: dict, injected: list) -> str:
+    """A warning when the renormalised Delta over all layers has another sign than at the injected layers."""
+    injected = [str(layer) for layer in injected]
+    layers = {str(layer): v for layer, v in renorm["layers"].items()}
+    at = [layers[layer] for layer in injected if layer in layers]
+    if not at or not renorm["delta_M_img"] or (sum(at) > 0) == (renorm["delta_M_img"] > 0):
+        return ""
+    others = ", ".join(f"{layer}: {_f(v)}" for layer, v in layers.items() if layer not in injected)
+    return (
+        f" **But not where the registers enter:** at layer(s) {', '.join(injected)} the renormalised ΔM_img is "
+        f"{_f(sum(at) / len(at))}, of the other sign; the overall value comes from the layers without registers "
+        f"({others}), where the two checkpoints differ only as two separately trained models do. So these "
+        "checkpoints do not show the registers taking over the image tokens' job (no per-layer episode test)."
+    )
+
+
+def _reading(c: dict) -> str:
     raw, renorm = _direction(c), _direction(c["renorm"])
     said = {
         1: "significantly positive",
@@ -142,7 +163,7 @@ def _comparison_section(result: dict) -> list[str]:
         + (expected or "no layer with registers")
         + ".",
         "",
-        reading(c),
+        reading(c, [layer for layer in reto_layers if reto_layers[layer]["M_reg"] > 0]),
         "",
     ]
     paired = result.get("rollouts", {}).get("paired_delta_M_img")
