@@ -1,6 +1,7 @@
 """bfloat16 weights on a CPU without bfloat16 instructions: one warning with the fix, and `--float32`."""
 
 import logging
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -45,21 +46,45 @@ def test_a_load_vlm_weights_policy_warns_once_and_float_silences_it(tiny_vlm, no
     assert not [r for r in caplog.records if "bfloat16 instructions" in r.getMessage()]
 
 
-def test_load_checkpoint_float32_casts_every_weight_exactly(tiny_vlm, tmp_path):
-    from retovla.evaluation import load_checkpoint
-
+def _bfloat16_checkpoint(tiny_vlm, path):
+    """A K=2 checkpoint saved in LeRobot's load_vlm_weights=true layout (most weights bfloat16)."""
     config = RetoVLAConfig(**policy_fields(tiny_vlm, load_vlm_weights=True), num_register_tokens=2)
     torch.manual_seed(0)
-    RetoVLAPolicy(config).save_pretrained(tmp_path)
+    RetoVLAPolicy(config).save_pretrained(path)
     stats = {
         "observation.state": {"mean": torch.zeros(STATE_DIM), "std": torch.ones(STATE_DIM)},
         "action": {"mean": torch.zeros(ACTION_DIM), "std": torch.ones(ACTION_DIM)},
     }
     for processor in make_retovla_pre_post_processors(config, stats):
-        processor.save_pretrained(tmp_path)
+        processor.save_pretrained(path)
+    return path
+
+
+def test_load_checkpoint_float32_casts_every_weight_exactly(tiny_vlm, tmp_path):
+    from retovla.evaluation import load_checkpoint
+
+    _bfloat16_checkpoint(tiny_vlm, tmp_path)
     saved, _, _ = load_checkpoint(tmp_path)
     cast, _, _ = load_checkpoint(tmp_path, float32=True)
     assert any(p.dtype == torch.bfloat16 for p in saved.parameters())  # LeRobot's loading kept bfloat16
     saved_weights = dict(saved.named_parameters())
     for name, weight in cast.named_parameters():
         assert weight.dtype == torch.float32 and torch.equal(weight, saved_weights[name].float()), name
+
+
+def test_serve_float32_casts_the_policies_it_loads(tiny_vlm, tmp_path):
+    from retovla.cli import build_parser
+    from retovla.serving import serve
+
+    _bfloat16_checkpoint(tiny_vlm, tmp_path)
+    spec = SimpleNamespace(policy_type="retovla", pretrained_name_or_path=str(tmp_path), device="cpu", rename_map={})
+    dtypes = {}
+    for float32 in (False, True):
+        server, servicer = serve(port=0, float32=float32)
+        try:
+            policy, _, _ = servicer._load(spec, context=None)
+        finally:
+            server.stop(0)
+        dtypes[float32] = {p.dtype for p in policy.parameters()}
+    assert torch.bfloat16 in dtypes[False] and dtypes[True] == {torch.float32}
+    assert build_parser().parse_args(["serve", "--float32"]).float32

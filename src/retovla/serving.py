@@ -70,8 +70,10 @@ class RetoVLAPolicyServer(PolicyServer):
         max_clients: int = 16,
         idle_timeout_s: float = 30.0,
         codec: SafeCodec | None = None,
+        float32: bool = False,
     ):
         super().__init__(config)
+        self.float32 = float32  # cast every loaded policy to float32 (exact for bfloat16 weights)
         self.idle_timeout_s = idle_timeout_s
         from lerobot.utils.import_utils import register_third_party_plugins
 
@@ -141,6 +143,8 @@ class RetoVLAPolicyServer(PolicyServer):
                     policy = get_policy_class(spec.policy_type).from_pretrained(spec.pretrained_name_or_path)
                 except Exception as err:  # unknown type, missing or broken checkpoint: that client's error only
                     context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"cannot load {spec.policy_type!r} policy: {err}")
+                if self.float32:
+                    policy.float()  # bfloat16 weights on a CPU without bfloat16 instructions: cpu_bfloat16.py
                 policy.to(spec.device)
                 device = {"device": spec.device}
                 pre, post = make_pre_post_processors(
@@ -241,18 +245,23 @@ def serve(
     tls: tuple[bytes, bytes] | None = None,
     insecure_pickle: bool = False,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    float32: bool = False,
 ) -> tuple[grpc.Server, RetoVLAPolicyServer]:
     """Start the server (non-blocking); returns (grpc server, servicer). `server.stop(0)` ends it.
 
     `token`: the shared secret every call must carry; required unless `host` is loopback. `tls`: (PEM
     certificate, PEM key). `insecure_pickle`: LeRobot's pickled payloads, refused unless `host` is
-    loopback. `max_message_bytes`: the largest payload accepted (also gRPC's per-message cap).
+    loopback. `max_message_bytes`: the largest payload accepted (also gRPC's per-message cap). `float32`:
+    cast every policy to float32 when it is loaded (exact; for bfloat16 checkpoints on CPUs without
+    bfloat16 instructions, where it is several times faster: docs/performance.md).
     """
     warnings = exposure_warnings(host, token, tls is not None, insecure_pickle)
     # LeRobot's config refuses port 0 ("any free port"); it only describes the server, the bind is below
     config = PolicyServerConfig(host=host, port=port or 8080, obs_queue_timeout=obs_queue_timeout)
     codec = (LegacyPickleCodec if insecure_pickle else SafeCodec)(max_message_bytes)
-    servicer = RetoVLAPolicyServer(config, max_clients=max_clients, idle_timeout_s=idle_timeout_s, codec=codec)
+    servicer = RetoVLAPolicyServer(
+        config, max_clients=max_clients, idle_timeout_s=idle_timeout_s, codec=codec, float32=float32
+    )
     for warning in warnings:
         servicer.logger.warning(warning)
     limit = max_message_bytes + GRPC_FRAMING_BYTES

@@ -61,6 +61,12 @@ def add_serving_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--token-file", help="file holding the shared secret every call must carry (required off loopback)")
     p.add_argument("--tls-cert", help="PEM certificate of this server (with --tls-key): clients must use TLS")
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    p.add_argument(
+        "--float32",
+        action="store_true",
+        help="cast each policy's weights to float32 when it is loaded (exact): a load_vlm_weights=true checkpoint "
+        "keeps bfloat16 weights, several times slower on CPUs without bfloat16 instructions (AVX512-BF16/AMX)",
+    )
     _add_common(p, "a client")
     p.set_defaults(func=serve_command)
 
@@ -110,6 +116,7 @@ def serve_command(args: argparse.Namespace) -> None:
         tls=tls,
         insecure_pickle=args.insecure_pickle,
         max_message_bytes=int(args.max_message_mb * MB),
+        float32=args.float32,
     )
     wire = "pickled payloads, INSECURE" if args.insecure_pickle else "JSON + safetensors"
     extras = "".join([", token" if token else "", ", TLS" if tls else ""])
