@@ -1,4 +1,4 @@
-"""The paper's five simulation tasks (Table I, Table IV) in MuJoCo, behind the suite contract:
+"""The paper's five simulation tasks (Table I; results in Table III) in MuJoCo, behind the suite contract:
 `sim` (all five) or `sim:<task>[,<task>...]` with tasks pick_place, stack_by_size, jenga, domino_line, mirror.
 
 A robosuite Panda with its parallel gripper under operational-space control (`scene.py`, `control.py`),
@@ -128,11 +128,16 @@ class SimSuite(Suite):
     def close(self) -> None:
         self._envs.close()
 
+    def extra_tables(self, baseline: list[dict], candidate: list[dict], plot: Path | None = None) -> list[str]:
+        from .paper import paper_beside_ours
+
+        return paper_beside_ours(baseline, candidate)
+
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
         start = self.first_start(run)
         views = "each task's Table I cameras" if not self.options.cameras else "cameras " + ", ".join(self.cameras)
         return (
-            "SmolVLA vs RetoVLA on the paper's simulation tasks (offline MuJoCo, Table IV)",
+            "SmolVLA vs RetoVLA on the paper's simulation tasks (offline MuJoCo, Table III)",
             f"Tasks {', '.join(self._tasks)}; {views} (observed: {', '.join(self.cameras)}) at {data.image_size} px; "
             f"{data.episodes_per_task} scripted demonstrations per task (DART noise {data.action_noise})",
             f"{run.episodes} held-out episodes per task (seeds {start:,} + i, shared by both policies)",

@@ -1,10 +1,10 @@
-"""The five tasks of the paper's simulation (Table I, Table IV), one module each."""
+"""The five tasks of the paper's simulation (Table I; results in Table III), one module each."""
 
 from __future__ import annotations
 
 import importlib
 
-#: name -> "module:class", in the paper's order (Table IV's rows)
+#: name -> "module:class", in the paper's order (Table III's rows)
 TASKS: dict[str, str] = {
     "pick_place": "pick_place:PickPlace",
     "stack_by_size": "stack_by_size:StackBySize",
@@ -15,7 +15,7 @@ TASKS: dict[str, str] = {
 
 
 def task_names(selection: str = "") -> tuple[str, ...]:
-    """The tasks of a selection: "" or "all" (every task, Table IV's order) or comma-separated names."""
+    """The tasks of a selection: "" or "all" (every task, Table III's order) or comma-separated names."""
     if selection in ("", "all"):
         return tuple(TASKS)
     names = tuple(t.strip() for t in selection.split(",") if t.strip())
