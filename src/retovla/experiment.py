@@ -131,6 +131,17 @@ PRESETS: dict[str, dict] = {
         "eval_episodes": 8,
         "val_episodes": 0,
     },
+    # the meaningful run on the same five tasks: 450 paired test episodes (5 tasks x 30 x 3 training seeds)
+    # detect +12%p (Table III's MSR gain) at any discordance (docs/benchmark.md, "Power"); sized for a GPU
+    "sim-stats": {
+        "suite": "sim",
+        "seeds": (0, 1, 2),
+        "episodes_per_task": 50,
+        "action_noise": 0.1,
+        "steps": 10000,
+        "eval_episodes": 30,
+        "val_episodes": 5,
+    },
     # the toy spatial task (target seen only in the image): SmolVLA vs RetoVLA in minutes
     "demo": {
         "suite": "toy",

@@ -1,0 +1,30 @@
+"""The named budgets: each builds (suite, tasks, arms) before anything runs, and each `*-stats` preset has the
+paired episodes to detect the paper's simulation effect (+12%p, Table III) even at the worst discordance."""
+
+import pytest
+
+from retovla.experiment import PRESETS, preset
+from retovla.report import PAPER_SIM_GAIN
+from retovla.stats import mcnemar_minimum_detectable_difference
+
+
+def paired_episodes(name: str) -> int:
+    s = preset(name)
+    return len(s.make_suite().tasks()) * s.eval_episodes * len(s.seeds)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_builds_its_suite_and_arms(name):
+    s = preset(name)
+    assert s.make_suite().tasks() and s.arms()
+
+
+@pytest.mark.parametrize("name", [n for n in PRESETS if n.endswith("stats")])
+def test_stats_presets_detect_the_papers_simulation_gain_at_any_discordance(name):
+    n = paired_episodes(name)
+    assert mcnemar_minimum_detectable_difference(n, 0.5) <= PAPER_SIM_GAIN, (name, n)
+    assert len(preset(name).seeds) >= 3 and preset(name).val_episodes > 0  # seed spread, checkpoint choice
+
+
+def test_the_sim_presets_pair_what_docs_benchmark_says():
+    assert paired_episodes("sim") == 40 and paired_episodes("sim-stats") == 450
