@@ -53,7 +53,7 @@ def test_main_job_report_contents(minimal_run):
         "Power: ",
         "What trains: the whole model",
         "## Distance to the paper's scale",
-        "`retovla libero recipe`",
+        "`retovla recipe --suite libero`",  # a Meta-World run: the paper benchmark's recipe
         "sigmoid(g) at the saved checkpoints",
         "retovla run --preset minimal",
         "## Checkpoints: last and best on validation",

@@ -95,6 +95,14 @@ def _tables(args: argparse.Namespace) -> None:
     print(text)
 
 
+def _recipe(args: argparse.Namespace) -> None:
+    from .recipe import GpuRecipe, gpu_target
+
+    target = gpu_target(args.suite)
+    recipe = GpuRecipe(target, args.start, args.steps, args.batch_size, args.decay_steps, args.n_action_steps)
+    print(recipe.script(), end="")
+
+
 def _run(args: argparse.Namespace) -> None:
     from .experiment import PRESETS, preset, run_experiment
 
@@ -390,6 +398,40 @@ def _add_tables(sub) -> None:
     p.set_defaults(func=_tables)
 
 
+def _add_recipe(sub) -> None:
+    from .recipe import STARTS, GpuRecipe
+
+    d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(GpuRecipe)})  # defaults, for --help
+    p = sub.add_parser(
+        "recipe",
+        help="print a suite's paper-scale GPU commands: its data, both arms trained, evaluated, the tables",
+        description="The paper's budget (100k steps, batch 64, K=0 vs K=2) with the schedule decaying over the "
+        "run and the execution horizon stated, on a suite that has such a recipe: any data preparation, "
+        "lerobot-train for both arms, `retovla evaluate` of each, `retovla tables`. Prints the shell script, runs "
+        "nothing. The choices and their sources: docs/libero.md and docs/sim.md ('GPU recipe').",
+    )
+    p.add_argument(
+        "--suite",
+        required=True,
+        help="the suite's registry name: libero (the paper's benchmark, its four suites) or sim (the paper's five "
+        "simulation tasks, Table III)",
+    )
+    p.add_argument(
+        "--start",
+        choices=list(STARTS),
+        default=d.start,
+        help="vlm: SmolVLM2-500M's first 16 layers and a new action expert (the paper's text); smolvla_base: "
+        "fine-tune lerobot/smolvla_base",
+    )
+    p.add_argument("--steps", type=int, default=d.steps, help=f"training steps (default {d.steps})")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
+    p.add_argument("--decay-steps", type=int, default=None, help="LR decay steps (default: the run's length)")
+    p.add_argument(
+        "--n-action-steps", type=int, default=d.n_action_steps, help=f"execution horizon (default {d.n_action_steps})"
+    )
+    p.set_defaults(func=_recipe)
+
+
 def _add_analyze(sub) -> None:
     p = sub.add_parser(
         "analyze",
@@ -448,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub)
     _add_merge(sub)
     _add_tables(sub)
+    _add_recipe(sub)
     _add_analyze(sub)
     _add_check_data(sub)
 

@@ -336,10 +336,11 @@ place); where the paper is silent the cell says so and names the source of what 
 """
     + "".join(f"| {name} | {ours} | {paper} |\n" for name, ours, paper in PAPER_SCALE_ROWS)
     + """
-The same comparison at the paper's stated budget, on a GPU machine with hub access: `retovla libero recipe`
-prints its commands (both arms trained with the learning rate decaying over the whole run, evaluated on the
-four LIBERO suites at a stated execution horizon, then the paper-format tables; `--start smolvla_base`
-fine-tunes the released SmolVLA instead; the choices and their sources: docs/libero.md, "GPU recipe").
+The same comparison at the paper's stated budget, on a GPU machine with hub access:
+`retovla recipe --suite libero` prints its commands (both arms trained with the learning rate decaying over
+the whole run, evaluated on the four LIBERO suites at a stated execution horizon, then the paper-format
+tables; `--start smolvla_base` fine-tunes the released SmolVLA instead; the choices and their sources:
+docs/libero.md, "GPU recipe").
 
 This project's own job on a GPU: `retovla run --preset stats --device cuda` (add `--gpus N` for
 accelerate's multi-GPU launch).

@@ -24,15 +24,20 @@ SUITES: dict[str, str] = {
 }
 
 
-def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) -> Suite:
-    """The suite named by `spec` (`name[:selection]`), with its own `options` and a `tasks` filter."""
-    name, _, selection = spec.partition(":")
+def suite_class(spec: str) -> type[Suite]:
+    """The `Suite` subclass of `spec`'s name (`name[:selection]`), imported on use."""
+    name = spec.partition(":")[0]
     if name not in SUITES:
         raise ValueError(
             f"Unknown suite {name!r} in {spec!r}: choose one of {', '.join(SUITES)} (e.g. metaworld:spatial)."
         )
     module, cls = SUITES[name].split(":")
-    suite_cls = getattr(importlib.import_module(module), cls)
+    return getattr(importlib.import_module(module), cls)
+
+
+def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) -> Suite:
+    """The suite named by `spec` (`name[:selection]`), with its own `options` and a `tasks` filter."""
+    suite_cls, selection = suite_class(spec), spec.partition(":")[2]
     try:
         return suite_cls(selection, options, tasks=tasks)
     except TypeError as err:  # an option the suite does not have
@@ -40,4 +45,4 @@ def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) 
         raise ValueError(f"{spec}: {err}; this suite's options are: {fields or 'none'}.") from None
 
 
-__all__ = ["SUITES", "DataBudget", "EvalRun", "Suite", "episode", "get_suite"]
+__all__ = ["SUITES", "DataBudget", "EvalRun", "Suite", "episode", "get_suite", "suite_class"]

@@ -9,6 +9,8 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
   Suite.describe(data, run)                   what the report says about the benchmark (title, data, evaluation)
   Suite.extra_tables(baseline, candidate)     tables a suite adds (LIBERO: the paper's appendix format)
   Suite.gripper_object_distances()            optional: gripper-to-object distance per env now (default None)
+  Suite.gpu_target()                          optional: the paper-scale GPU comparison's data and evaluation
+                                              (`retovla recipe`; default None: the suite has none)
 
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
@@ -30,6 +32,10 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ..recipe import GpuTarget
 
 #: The file a finished demo generation writes last (its presence marks the dataset done).
 GENERATION_FILE = "retovla_generation.json"
@@ -219,6 +225,12 @@ class Suite(ABC):
         """(policy, preprocessor, postprocessor) of the suite's scripted expert behind LeRobot's policy
         interface, to check the evaluation harness itself; suites without one say so."""
         raise ValueError(f"the {self.name} suite has no scripted expert policy to evaluate.")
+
+    @classmethod
+    def gpu_target(cls) -> GpuTarget | None:
+        """Where the paper-scale comparison on this suite gets its demonstrations and what it evaluates
+        (`retovla recipe --suite NAME` prints it); None (the default): the suite has no such recipe."""
+        return None
 
     def gripper_object_distances(self) -> list[float] | None:
         """The distance from the gripper to the task's object in each env of the batch being evaluated, at the

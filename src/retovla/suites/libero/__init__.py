@@ -12,8 +12,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, episode
+
+if TYPE_CHECKING:
+    from ...recipe import GpuTarget
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,22 @@ class LiberoSuite(Suite):
         if bad:
             raise ValueError(f"task ids {bad} are not in {self.selection} (0..9).")
         self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
+
+    @classmethod
+    def gpu_target(cls) -> GpuTarget:
+        """LeRobot's `lerobot/libero` (the four suites in one dataset), each suite evaluated on its 50 fixed init
+        states (one episode per state) without fast rendering, as hub-trained checkpoints are (docs/libero.md)."""
+        from ...recipe import GpuTarget
+        from .env import SUITES
+
+        return GpuTarget(
+            suite=cls.name,
+            dataset=("--dataset.repo_id=lerobot/libero", "--dataset.video_backend=torchcodec"),
+            episodes=50,
+            docs="docs/libero.md",
+            selections=tuple(SUITES),
+            evaluate_options=("--option=fast_render=false",),
+        )
 
     def tasks(self) -> list[str]:
         ids = self.task_ids if self.task_ids is not None else range(10)

@@ -31,19 +31,12 @@ def _skills(args: argparse.Namespace) -> None:
     print(skills_markdown())
 
 
-def _recipe(args: argparse.Namespace) -> None:
-    from .recipe import GpuRecipe
-
-    recipe = GpuRecipe(args.start, args.steps, args.batch_size, args.decay_steps, args.n_action_steps)
-    print(recipe.script(), end="")
-
-
 def add_libero_parser(sub) -> None:
-    """Register `retovla libero check`, `skills` and `recipe` (demos, evaluation, tables: suite-wide commands)."""
+    """Register `retovla libero check` and `skills` (demos, evaluation, tables, the GPU recipe: suite-wide commands)."""
     top = sub.add_parser(
         "libero",
-        help="LIBERO offline: check the setup (demos, evaluation, tables: retovla generate/evaluate/tables "
-        "--suite libero:<suite>)",
+        help="LIBERO offline: check the setup, list the skills (demos, evaluation, tables: retovla generate/evaluate/"
+        "tables --suite libero:<suite>; the GPU recipe: retovla recipe --suite libero)",
         description="LIBERO (the paper's benchmark) through LeRobot's LIBERO env, fully offline on the bundled "
         "assets. Protocol: evaluation episode i of a task starts from LIBERO's fixed init state i; demos start "
         "from LIBERO's random placement (training seeds), never from those init states.",
@@ -63,30 +56,3 @@ def add_libero_parser(sub) -> None:
         description="Reads each task's instruction and BDDL goal from hf-libero's files (no simulator).",
     )
     p.set_defaults(func=_skills)
-    _add_recipe(lsub)
-
-
-def _add_recipe(lsub) -> None:
-    from .recipe import STARTS, GpuRecipe
-
-    d = GpuRecipe()
-    p = lsub.add_parser(
-        "recipe",
-        help="print the paper-scale GPU commands: both arms trained, evaluated on the four suites, the tables",
-        description="The paper's budget (100k steps, batch 64, K=0 vs K=2) with the schedule decaying over the "
-        "run and the execution horizon stated; see docs/libero.md ('GPU recipe').",
-    )
-    p.add_argument(
-        "--start",
-        choices=list(STARTS),
-        default=d.start,
-        help="vlm: SmolVLM2-500M's first 16 layers and a new action expert (the paper's text); smolvla_base: "
-        "fine-tune lerobot/smolvla_base",
-    )
-    p.add_argument("--steps", type=int, default=d.steps, help=f"training steps (default {d.steps})")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
-    p.add_argument("--decay-steps", type=int, default=None, help="LR decay steps (default: the run's length)")
-    p.add_argument(
-        "--n-action-steps", type=int, default=d.n_action_steps, help=f"execution horizon (default {d.n_action_steps})"
-    )
-    p.set_defaults(func=_recipe)

@@ -16,9 +16,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
 from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
+
+if TYPE_CHECKING:
+    from ...recipe import GpuTarget
+
+#: the paper-scale recipe's demonstrations (docs/sim.md, "GPU recipe"): our choices, the paper states none
+RECIPE_DATA, RECIPE_BUDGET = "data/sim", DataBudget(episodes_per_task=50, image_size=256, action_noise=0.1)
 
 
 @dataclass(frozen=True)
@@ -59,6 +66,25 @@ class SimSuite(Suite):
             self.cameras = tuple(c for c in CAMERAS if any(c in s.cameras for s in specs))
         self._lengths = {s.name: self.options.episode_length or s.episode_length for s in specs}
         self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
+
+    @classmethod
+    def gpu_target(cls) -> GpuTarget:
+        """The five tasks' scripted demonstrations made first (`RECIPE_BUDGET`) into a local dataset, then 50
+        held-out episodes per task (seeds 1,000,000 + i)."""
+        from ...recipe import GpuTarget
+
+        b = RECIPE_BUDGET
+        generate = (
+            f"retovla generate --suite {cls.name} --episodes {b.episodes_per_task} --image-size {b.image_size} "
+            f"--action-noise {b.action_noise} --out {RECIPE_DATA}"
+        )
+        return GpuTarget(
+            suite=cls.name,
+            dataset=(f"--dataset.repo_id=local/retovla_{cls.name}", f"--dataset.root={RECIPE_DATA}"),
+            episodes=50,
+            docs="docs/sim.md",
+            prepare=(generate,),
+        )
 
     def tasks(self) -> list[str]:
         return list(self._tasks)
