@@ -143,3 +143,17 @@ def test_the_docs_show_what_the_recipe_prints():
     assert GpuRecipe(LIBERO).script() in (ROOT / "README.md").read_text()
     assert GpuRecipe(LIBERO, "smolvla_base").script() in (ROOT / "docs" / "libero.md").read_text()
     assert GpuRecipe(SIM).script() in (ROOT / "docs" / "sim.md").read_text()
+
+
+def test_the_reports_paper_scale_section_is_its_suites():
+    from retovla.experiment import preset
+    from retovla.report import _paper_scale_lines
+    from retovla.suites import get_suite
+
+    settings = preset("minimal")
+    sim, toy = (_paper_scale_lines(settings, get_suite(spec))[0] for spec in ("sim", "toy"))
+    assert "`retovla recipe --suite sim`" in sim and "docs/sim.md" in sim and "--suite libero`" not in sim
+    assert "Unity's MuJoCo engine" in sim and "LIBERO Spatial, Object, Goal and 10" not in sim
+    # a suite without a recipe: the paper's benchmark's data and recipe
+    assert "`retovla recipe --suite libero`" in toy and "LIBERO Spatial, Object, Goal and 10" in toy
+    assert "`libero:libero_10`" in toy and "docs/libero.md" in toy

@@ -312,8 +312,7 @@ PAPER_SCALE_ROWS = (
     ("registers", "K as in the tables above",
      '"two Register Tokens" in the action expert; injected "at the final layer" (the authors\' repository '
      "README, not the paper)"),
-    ("data", "{episodes} scripted {benchmark} episodes, {size} px",
-     "LIBERO Spatial, Object, Goal and 10; image size not stated (SmolVLA's default in LeRobot pads to 512 px)"),
+    ("data", "{episodes} scripted {benchmark} episodes, {size} px", "{paper_data}"),
     ("training", "{steps} steps, batch {batch}",
      '"100k steps with a batch size of 64"; the learning-rate schedule is not stated (SmolVLA\'s preset in '
      "LeRobot decays over 30k steps)"),
@@ -336,16 +335,27 @@ place); where the paper is silent the cell says so and names the source of what 
 """
     + "".join(f"| {name} | {ours} | {paper} |\n" for name, ours, paper in PAPER_SCALE_ROWS)
     + """
-The same comparison at the paper's stated budget, on a GPU machine with hub access:
-`retovla recipe --suite libero` prints its commands (both arms trained with the learning rate decaying over
-the whole run, evaluated on the four LIBERO suites at a stated execution horizon, then the paper-format
-tables; `--start smolvla_base` fine-tunes the released SmolVLA instead; the choices and their sources:
-docs/libero.md, "GPU recipe").
+{recipe}
 
 This project's own job on a GPU: `retovla run --preset stats --device cuda` (add `--gpus N` for
 accelerate's multi-GPU launch).
 """
 )
+
+
+def _recipe_paragraph(suite) -> str:
+    """Where the report points for the paper's budget: the recipe of its suite, else the paper's benchmark's."""
+    from .recipe import PAPER_BENCHMARK, gpu_target
+
+    target = suite.gpu_target() or gpu_target(PAPER_BENCHMARK)
+    prepared = "its demonstrations made first, " if target.prepare else ""
+    return (
+        "The same comparison at the paper's stated budget, on a GPU machine with hub access: "
+        f"`retovla recipe --suite {target.suite}` prints its commands ({prepared}both arms trained with the "
+        f"learning rate decaying over the whole run, evaluated on {', '.join(f'`{s}`' for s in target.specs)} at a "
+        "stated execution horizon, then `retovla tables`; `--start smolvla_base` fine-tunes the released SmolVLA "
+        f'instead; the choices and their sources: {target.docs}, "GPU recipe").'
+    )
 
 
 def _setup_lines(s, suite) -> list[str]:
@@ -522,6 +532,8 @@ def _paper_scale_lines(s, suite) -> list[str]:
             eval=s.eval_episodes,
             seeds=len(s.seeds),
             horizon=s.n_action_steps,
+            paper_data=suite.paper_data,
+            recipe=_recipe_paragraph(suite),
         )
     ]
 

@@ -11,6 +11,7 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
   Suite.gripper_object_distances()            optional: gripper-to-object distance per env now (default None)
   Suite.gpu_target()                          optional: the paper-scale GPU comparison's data and evaluation
                                               (`retovla recipe`; default None: the suite has none)
+  Suite.paper_data                            the paper's side of the report's data row (default: LIBERO's)
 
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
@@ -135,6 +136,11 @@ class Suite(ABC):
     #: the first start id of the held-out test range and of the validation range (EvalRun.start = None)
     eval_start: int = 0
     validation_start: int = 0
+    #: what the paper trained and evaluated on, for the report's "Distance to the paper's scale" (the paper's
+    #: benchmark, LIBERO, unless the suite reproduces another of its experiments)
+    paper_data: str = (
+        "LIBERO Spatial, Object, Goal and 10; image size not stated (SmolVLA's default in LeRobot pads to 512 px)"
+    )
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         self.selection = selection

@@ -49,6 +49,11 @@ class SimSuite(Suite):
     Options = SimOptions
     eval_start = EVAL_SEED_BASE
     validation_start = VALIDATION_SEED_BASE
+    paper_data = (
+        'its own simulation, which "digitally replicated our real-world setup using Unity\'s MuJoCo engine" '
+        '(section IV-A, "Custom Simulation Environment"), the five tasks of Table III; how many demonstrations, '
+        "how they were made and the image size are not stated"
+    )
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         from .env import check_cameras
