@@ -266,6 +266,31 @@ def test_experts_solve_a_held_out_seed_of_every_task_through_the_harness():
     assert all(e["success"] for e in results["episodes"]), results["episodes"]
 
 
+def test_gripper_object_distance_is_the_grip_site_to_the_nearest_object_picked_up(envs):
+    """The gate trace's distance (`Suite.gripper_object_distances`): every task names bodies it has; along the
+    expert's approach the distance to them shrinks; the suite gives it per env of the open batch, else None."""
+    from retovla.suites.sim.evaluation import vector_env
+
+    for task, env in envs.items():
+        env.reset(seed=EVAL_SEED_BASE)
+        grip = env.data.site(env.osc.site).xpos
+        by_hand = min(np.linalg.norm(env.data.body(name).xpos - grip) for name in env.spec_task.objects)
+        assert env.spec_task.objects and env.gripper_object_distance() == pytest.approx(by_hand), task
+        start = env.gripper_object_distance()
+        for _ in range(30):
+            env.step(env.expert_action())
+        assert env.gripper_object_distance() < start - 0.02, task  # the expert goes for the object first
+    suite = get_suite("sim:pick_place")
+    assert suite.gripper_object_distances() is None  # no batch open
+    vec = suite._envs.get("batch", lambda: vector_env(2, **suite.env_kwargs("pick_place", SIZE)))
+    try:
+        vec.reset(seed=[EVAL_SEED_BASE, EVAL_SEED_BASE + 1])
+        distances = suite.gripper_object_distances()
+        assert distances == [e.unwrapped.gripper_object_distance() for e in vec.envs] and distances[0] != distances[1]
+    finally:
+        suite.close()
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim") / "ds"

@@ -156,6 +156,12 @@ class SimSuite(Suite):
             "fps": 20,
         }
 
+    def gripper_object_distances(self) -> list[float] | None:
+        """Grip site to the nearest object the task picks up, per env of the open batch
+        (`SimEnv.gripper_object_distance`); None when no batch is open."""
+        vec = self._envs.current()
+        return None if vec is None else [env.unwrapped.gripper_object_distance() for env in vec.envs]
+
     def close(self) -> None:
         self._envs.close()
 

@@ -253,6 +253,11 @@ class SimEnv(gym.Env):
         robot = self._robot_geoms
         return bool(np.any(((bodies[geom1] == target) & robot[geom2]) | ((bodies[geom2] == target) & robot[geom1])))
 
+    def gripper_object_distance(self) -> float:
+        """min over the task's `objects` of ||p_grip - p_object|| (m): grip site to body centre, privileged state."""
+        grip = self.osc.pos
+        return float(min(np.linalg.norm(self.data.body(name).xpos - grip) for name in self.spec_task.objects))
+
     def measure(self) -> dict:
         """What the task's success predicate decided on at this state."""
         return self.spec_task.measure(self)

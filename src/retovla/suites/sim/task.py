@@ -33,6 +33,7 @@ class Task:
     cameras: tuple[str, ...] = ()  # Table I's camera views
     episode_length: int = 300  # control steps (20 Hz) before an episode is cut
     reflections: bool = False  # render reflective materials (the mirror)
+    objects: tuple[str, ...] = ()  # the bodies the hand picks up (the gate trace's gripper-object distance)
 
     def xml(self) -> str:
         """The task's objects: a `<mujoco>` document whose sections are merged into the scene."""

@@ -68,6 +68,7 @@ class DominoLine(Task):
     )
     cameras = ("top", "wrist")
     episode_length = 700
+    objects = DOMINOES
 
     def xml(self) -> str:
         return document(*(box_body(n, HALF, rgba) for n, rgba in zip(DOMINOES, COLOURS.values(), strict=True)))

@@ -49,6 +49,7 @@ class Jenga(Task):
     instruction = "Pull out the protruding blue Jenga block from the tower carefully, and place it on top of the stack"
     cameras = ("top", "wrist")
     episode_length = 300
+    objects = ("blue_block",)  # the block pulled and placed (the tower's others are not picked up)
 
     def xml(self) -> str:
         wood = [_block(name, WOODS[i % 2]) for i, name in enumerate(WOOD_BLOCKS)]

@@ -82,6 +82,7 @@ class CleanMirror(Task):
     instruction = "Pick up the eraser using mirror reflection, erase drawing from mirror"
     cameras = ("wrist",)
     episode_length = 400
+    objects = ("eraser",)
     reflections = True
 
     def xml(self) -> str:

@@ -66,6 +66,7 @@ class PickPlace(Task):
     instruction = "Pick up the red cube and place it on the pallet"
     cameras = ("top", "side")
     episode_length = 200
+    objects = ("cube",)
 
     def xml(self) -> str:
         return document(box_body("cube", [CUBE_HALF] * 3, RED), pallet_body())

@@ -55,6 +55,7 @@ class StackBySize(Task):
     instruction = "Pick up the red cubes and stack them on the fixed blue platform in order from largest to smallest..."
     cameras = ("top", "side")
     episode_length = 600
+    objects = tuple(name for name, _ in CUBES)
 
     def xml(self) -> str:
         cubes = [box_body(name, [half] * 3, RED) for name, half in CUBES]
