@@ -15,7 +15,7 @@ from .arms import DEFAULT_GATE, Arm, run_arm
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
-from .stats import SE_LABEL, percent_points
+from .stats import SE_LABEL, percent, percent_points
 from .training import LOG_LINE
 
 ALPHA = 0.05
@@ -87,10 +87,6 @@ def compare(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str =
     return {**cmp, "per_seed": per_seed}
 
 
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}%"
-
-
 def comparison_tables(
     baseline: list[dict], candidate: list[dict], name: str = "RetoVLA", plots: Path | None = None
 ) -> str:
@@ -129,14 +125,15 @@ def table_markdown(cmp: dict, tasks: list[str], k: int | str) -> list[str]:
     for task in tasks:
         r = cmp["rows"][task]
         lines.append(
-            f"| {task} | {_pct(r['base_rate'])} {_ci(r['base_ci'])} | {_pct(r['new_rate'])} {_ci(r['new_ci'])} "
+            f"| {task} | {percent(r['base_rate'])} {_ci(r['base_ci'])} | {percent(r['new_rate'])} {_ci(r['new_ci'])} "
             f"| {100 * (r['new_rate'] - r['base_rate']):+.1f}%p | {r['mcnemar']['pvalue']:.3f} |"
         )
     m, overall = cmp["msr"], cmp["rows"]["overall"]
     low, high = overall["delta_ci"]
     lines += [
-        f"| **MSR** (mean ± {SE_LABEL}; [95% CI] of all episodes) | {_pct(m['base'])} ± {percent_points(m['base_se'])} "
-        f"{_ci(overall['base_ci'])} | {_pct(m['new'])} ± {percent_points(m['new_se'])} {_ci(overall['new_ci'])} "
+        f"| **MSR** (mean ± {SE_LABEL}; [95% CI] of all episodes) | {percent(m['base'])} ± "
+        f"{percent_points(m['base_se'])} {_ci(overall['base_ci'])} | {percent(m['new'])} ± "
+        f"{percent_points(m['new_se'])} {_ci(overall['new_ci'])} "
         f"| {100 * m['delta']:+.1f}%p [{100 * low:+.1f}, {100 * high:+.1f}] | {overall['mcnemar']['pvalue']:.3f} "
         "(all episodes) |",
         "",
@@ -151,7 +148,7 @@ def table_markdown(cmp: dict, tasks: list[str], k: int | str) -> list[str]:
 
 
 def _ci(ci: tuple[float, float]) -> str:
-    return f"[{_pct(ci[0])}, {_pct(ci[1])}]"
+    return f"[{percent(ci[0])}, {percent(ci[1])}]"
 
 
 def detectable_sentence(row: dict) -> str:
@@ -267,7 +264,9 @@ def _ablation_table(rows: list[tuple], base_msr: float, several: bool) -> list[s
             name = f"RetoVLA ({arm.gate} gate)"
         gate = (" none |" if arm.k == 0 else f" {arm.gate} |") if several else ""
         delta, pval = ("", "") if p is None else (f"{100 * (msr - base_msr):+.1f}%p", f"{p:.3f}")
-        lines.append(f"| {name} | {arm.k} |{gate} {_pct(msr)} | [{_pct(ci[0])}, {_pct(ci[1])}] | {delta} | {pval} |")
+        lines.append(
+            f"| {name} | {arm.k} |{gate} {percent(msr)} | [{percent(ci[0])}, {percent(ci[1])}] | {delta} | {pval} |"
+        )
     return lines
 
 
@@ -443,7 +442,7 @@ def _verdict_lines(cmp: dict, base_k: int, arm: Arm) -> list[str]:
     if len(cmp["per_seed"]) > 1:
         base = [v[base_k] for v in cmp["per_seed"].values()]
         new = [v[arm.k] for v in cmp["per_seed"].values()]
-        spread = [f"{_pct(np.mean(x))} ± {100 * np.std(x, ddof=1):.1f}" for x in (base, new)]
+        spread = [f"{percent(np.mean(x))} ± {100 * np.std(x, ddof=1):.1f}" for x in (base, new)]
         lines.append(
             f"Over {len(base)} training seeds, mean success over tasks: SmolVLA {spread[0]}, "
             f"{arm.label} {spread[1]} (± sample SD over seeds)."

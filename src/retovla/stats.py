@@ -80,6 +80,16 @@ def percent_points(x: float | None) -> str:
     return "n/a" if x is None or x != x else f"{100 * x:.1f}"
 
 
+def percent(x: float) -> str:
+    """A rate as the tables print it: 0.125 -> '12.5%'."""
+    return f"{100 * x:.1f}%"
+
+
+def change_points(x: float) -> str:
+    """A change of rates in percentage points, signed: 0.125 -> '+12.5%p'."""
+    return f"{100 * x:+.1f}%p"
+
+
 def mcnemar_minimum_detectable_difference(n: int, discordant: float, alpha: float = 0.05, power: float = 0.8) -> float:
     """Smallest paired difference |p_second - p_first| that n paired episodes detect with the given power.
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ...compare import msr_over_tasks, outcomes, paired_row
-from ...stats import SE_LABEL, percent_points
+from ...stats import SE_LABEL, change_points, percent, percent_points
 from .skills import CATEGORIES, benchmark_skills
 
 SUITE_TITLES = {
@@ -36,16 +36,8 @@ TASK_CHARACTERISTICS = {
 NOT_RECORDED = "not recorded"
 
 
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}%"
-
-
 def _ci(low: float, high: float) -> str:
     return f"[{100 * low:.0f}, {100 * high:.0f}]"
-
-
-def _delta(x: float) -> str:
-    return f"{100 * x:+.1f}%p"
 
 
 def _suite_of(task: str) -> str:
@@ -102,14 +94,15 @@ def suite_table(cmp: dict, base_name: str = "SmolVLA", cand_name: str = "RetoVLA
     ]
     for task_id, t in cmp["tasks"].items():
         lines.append(
-            f"| {task_id} | {_pct(t['base_rate'])} {_ci(*t['base_ci'])} | {_pct(t['new_rate'])} {_ci(*t['new_ci'])} | "
-            f"{_delta(t['delta'])} {_ci(*t['delta_ci'])} | {t['mcnemar']['pvalue']:.3f} | {t['n']} |"
+            f"| {task_id} | {percent(t['base_rate'])} {_ci(*t['base_ci'])} | {percent(t['new_rate'])} "
+            f"{_ci(*t['new_ci'])} | {change_points(t['delta'])} {_ci(*t['delta_ci'])} | "
+            f"{t['mcnemar']['pvalue']:.3f} | {t['n']} |"
         )
     m = cmp["msr"]
     lines.append(
-        f"| **MSR** | {_pct(m['base'])} ± {percent_points(m['base_se'])} {_ci(*m['base_ci'])} | "
-        f"{_pct(m['new'])} ± {percent_points(m['new_se'])} {_ci(*m['new_ci'])} | "
-        f"{_delta(m['delta'])} {_ci(*m['delta_ci'])} | {m['mcnemar']['pvalue']:.3f} | {m['n']} |"
+        f"| **MSR** | {percent(m['base'])} ± {percent_points(m['base_se'])} {_ci(*m['base_ci'])} | "
+        f"{percent(m['new'])} ± {percent_points(m['new_se'])} {_ci(*m['new_ci'])} | "
+        f"{change_points(m['delta'])} {_ci(*m['delta_ci'])} | {m['mcnemar']['pvalue']:.3f} | {m['n']} |"
     )
     return "\n".join(lines)
 
@@ -125,8 +118,8 @@ def summary_table(comparisons: list[dict], base_name: str = "SmolVLA", cand_name
     for cmp in comparisons:
         m, suite = cmp["msr"], cmp["suite"]
         lines.append(
-            f"| {SUITE_TITLES.get(suite, suite)} | {TASK_CHARACTERISTICS.get(suite, '')} | {_pct(m['base'])} | "
-            f"{_pct(m['new'])} | {_delta(m['delta'])} {_ci(*m['delta_ci'])} | {m['mcnemar']['pvalue']:.3f} | "
+            f"| {SUITE_TITLES.get(suite, suite)} | {TASK_CHARACTERISTICS.get(suite, '')} | {percent(m['base'])} | "
+            f"{percent(m['new'])} | {change_points(m['delta'])} {_ci(*m['delta_ci'])} | {m['mcnemar']['pvalue']:.3f} | "
             f"{_horizons(cmp)} |"
         )
     differ = [SUITE_TITLES.get(c["suite"], c["suite"]) for c in comparisons if len(set(c.get("horizons", ()))) > 1]
@@ -160,7 +153,7 @@ def skill_table(breakdown: dict[str, dict], base_name: str = "SmolVLA", cand_nam
     for category, cmp in breakdown.items():
         m = cmp["msr"]
         lines.append(
-            f"| {category} | {m['tasks']} | {_pct(m['base'])} | {_pct(m['new'])} | {_delta(m['delta'])} "
+            f"| {category} | {m['tasks']} | {percent(m['base'])} | {percent(m['new'])} | {change_points(m['delta'])} "
             f"{_ci(*m['delta_ci'])} | {m['mcnemar']['pvalue']:.3f} | {m['n']} |"
         )
     return "\n".join(lines)

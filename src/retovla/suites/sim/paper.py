@@ -9,7 +9,7 @@ being the standard error over the 5 tasks. The paper gives neither episode count
 from __future__ import annotations
 
 from ...compare import compare, outcomes
-from ...stats import SE_LABEL, mean_and_standard_error, percent_points
+from ...stats import SE_LABEL, change_points, mean_and_standard_error, percent, percent_points
 from .tasks import get_task
 
 #: task -> (SmolVLA, RetoVLA) success rate, Table III
@@ -20,14 +20,6 @@ PAPER_TABLE_III: dict[str, tuple[float, float]] = {
     "domino_line": (0.28, 0.52),
     "mirror": (0.46, 0.56),
 }
-
-
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}%"
-
-
-def _delta(x: float) -> str:
-    return f"{100 * x:+.1f}%p"
 
 
 def paper_msr(tasks: list[str]) -> tuple[float, float, float, float]:
@@ -58,14 +50,15 @@ def paper_beside_ours(baseline: list[dict], candidate: list[dict]) -> list[str]:
         (pb, pn), r = PAPER_TABLE_III[t], cmp["rows"][t]
         low, high = r["delta_ci"]
         lines.append(
-            f"| {get_task(t).title} | {_pct(pb)} | {_pct(pn)} | {_delta(pn - pb)} | {_pct(r['base_rate'])} | "
-            f"{_pct(r['new_rate'])} | {_delta(r['delta'])} [{100 * low:+.0f}, {100 * high:+.0f}] |"
+            f"| {get_task(t).title} | {percent(pb)} | {percent(pn)} | {change_points(pn - pb)} | "
+            f"{percent(r['base_rate'])} | {percent(r['new_rate'])} | "
+            f"{change_points(r['delta'])} [{100 * low:+.0f}, {100 * high:+.0f}] |"
         )
     pb, pb_se, pn, pn_se = paper_msr(tasks)
     m = cmp["msr"]
     lines.append(
-        f"| **MSR** ± {SE_LABEL} | {_pct(pb)} ± {percent_points(pb_se)} | {_pct(pn)} ± {percent_points(pn_se)} | "
-        f"{_delta(pn - pb)} | {_pct(m['base'])} ± {percent_points(m['base_se'])} | "
-        f"{_pct(m['new'])} ± {percent_points(m['new_se'])} | {_delta(m['delta'])} |"
+        f"| **MSR** ± {SE_LABEL} | {percent(pb)} ± {percent_points(pb_se)} | {percent(pn)} ± {percent_points(pn_se)} | "
+        f"{change_points(pn - pb)} | {percent(m['base'])} ± {percent_points(m['base_se'])} | "
+        f"{percent(m['new'])} ± {percent_points(m['new_se'])} | {change_points(m['delta'])} |"
     )
     return [*lines, ""]
