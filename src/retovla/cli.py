@@ -232,7 +232,7 @@ def _add_run(sub) -> None:
         default="default",
         help="default (metaworld:spatial, about 15 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
         "task), libero (libero:libero_spatial, see README for its time), libero-stats, sim (the paper's five "
-        "simulation tasks, about 2 h here), sim-stats (the same, 3 seeds, 450 paired episodes: a GPU run), demo "
+        "simulation tasks, about 80 min here), sim-stats (the same, 3 seeds, 450 paired episodes: a GPU run), demo "
         "(the toy task, minutes), minimal and libero-minimal (tests)",
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")

@@ -121,8 +121,8 @@ PRESETS: dict[str, dict] = {
         "chunk_size": 4,
         "n_action_steps": 4,
     },
-    # the paper's five simulation tasks (suites/sim, Table I cameras): sized to about an hour here by estimate
-    # (docs/sim.md speeds), not yet run
+    # the paper's five simulation tasks (suites/sim, Table I cameras): 77 min on the 2-core AMD machine, where
+    # both policies solve none of its 40 episodes (docs/results/sim_preset): a check of the pipeline
     "sim": {
         "suite": "sim",
         "episodes_per_task": 10,
