@@ -27,7 +27,7 @@ import numpy as np
 
 from ..demos import image_features
 from .env import TRAIN_SEED_BASE, make_env, max_steps, task_suite
-from .expert import PickPlaceExpert, UnsupportedTaskError
+from .expert import TaskExpert, UnsupportedTaskError
 
 FPS = 20  # LIBERO's control frequency (LeRobot's LiberoEnv config)
 META_FILE = "retovla_generation.json"
@@ -96,10 +96,10 @@ def _batch_nested(tree):
 def run_expert_episode(env, seed: int, rng: np.random.Generator | None = None, action_noise: float = 0.0):
     """One scripted episode from LIBERO's random placement `seed`: (frames, actions, success, steps).
 
-    Raises UnsupportedTaskError when the task is not one pick-and-place.
+    Raises UnsupportedTaskError when a goal predicate of the task has no primitive.
     """
     obs, _ = env.reset(seed=seed)
-    expert = PickPlaceExpert(env.problem)
+    expert = TaskExpert(env.problem)
     frames, actions, success = [], [], False
     for _ in range(env._max_episode_steps):
         eef = obs["robot_state"]["eef"]

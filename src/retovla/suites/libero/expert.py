@@ -23,7 +23,8 @@ the table), with the fingers across its narrower side (world x/y span of its col
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,27 +32,51 @@ GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
 POSITION_GAIN = 20.0  # action units per metre of error (1 unit = 0.05 m of controller motion)
 TILT_GAIN = 2.0  # action units per radian of tilt away from pointing straight down
 YAW_GAIN = 3.0  # action units per radian of yaw error (1 unit = 0.5 rad of controller rotation)
+DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
 
 
 class UnsupportedTaskError(ValueError):
-    """The task's goal is not a single pick-and-place the scripted expert can do honestly."""
+    """The task's goal holds a predicate the scripted expert can not do honestly."""
+
+
+#: LIBERO's goal predicates (`libero/envs/predicates`) the expert has a primitive for, with their arity
+PREDICATES = {"on": 2, "in": 2, "open": 1, "close": 1, "turnon": 1, "turnoff": 1}
 
 
 @dataclass(frozen=True)
 class Goal:
-    """What the BDDL goal asks: put `obj` `relation` ("on" | "in") `target`."""
+    """One goal predicate: `relation` ("on" | "in" | "open" | "close" | "turnon" | "turnoff") of `obj`,
+    and for "on" / "in" the `target` it goes on or into."""
 
     relation: str
     obj: str
-    target: str
+    target: str | None = None
+
+
+def parse_goals(goal_state: list[list[str]]) -> list[Goal]:
+    """The task's goal predicates in the order the expert does them, else UnsupportedTaskError.
+
+    LIBERO's goal is a conjunction, checked all at once at the end; the expert does one predicate after
+    another. A `Close` is done last (LIBERO-10's "put the bowl in the drawer and close it" lists the
+    Close first, yet the drawer must stay open for the bowl); otherwise the BDDL order is kept.
+    """
+    if not goal_state:
+        raise UnsupportedTaskError("the goal is empty")
+    goals = []
+    for predicate in goal_state:
+        name, args = predicate[0].lower(), predicate[1:]
+        if PREDICATES.get(name) != len(args):
+            raise UnsupportedTaskError(f"no primitive for the goal predicate {predicate} (known: {sorted(PREDICATES)})")
+        goals.append(Goal(name, args[0], args[1] if len(args) == 2 else None))
+    return sorted(goals, key=lambda g: g.relation == "close")
 
 
 def parse_goal(goal_state: list[list[str]]) -> Goal:
-    """The single `(On a b)` / `(In a b)` goal of a task, else UnsupportedTaskError."""
-    if len(goal_state) != 1 or len(goal_state[0]) != 3 or goal_state[0][0].lower() not in ("on", "in"):
+    """The single `(On a b)` / `(In a b)` goal of a task, else UnsupportedTaskError (one pick-and-place)."""
+    goals = parse_goals(goal_state)
+    if len(goals) != 1 or goals[0].relation not in ("on", "in"):
         raise UnsupportedTaskError(f"goal {goal_state} is not one (On a b) / (In a b) predicate")
-    relation, obj, target = goal_state[0]
-    return Goal(relation.lower(), obj, target)
+    return goals[0]
 
 
 @dataclass
@@ -63,31 +88,54 @@ class Waypoint:
     hold_steps: int = 0  # steps to stay once reached (lets the gripper close/open)
     carry: bool = False  # xy follows the target minus the held object's live offset from the fingers
     finger_angle: float = np.pi / 2  # direction the fingers close along, in the xy plane (start pose: y)
-    slow: bool = False  # at most a quarter of full speed (the first centimetres of a lift)
+    speed: float = 1.0  # largest action magnitude per axis (0.25: the first centimetres of a lift)
+    until: Callable[[], bool] | None = None  # move on as soon as this holds (a joint far enough)
+    offset: np.ndarray | None = None  # instead of `position`: this far from where the hand is when it starts
+    approach: np.ndarray = field(default_factory=DOWN.copy)  # where the hand points (horizontal: fingers along z)
+
+    def fingers(self) -> np.ndarray:
+        """Direction the fingers close along: `finger_angle` in the xy plane, or z when the hand is horizontal."""
+        if abs(self.approach[2]) > 0.9:
+            return np.array([np.cos(self.finger_angle), np.sin(self.finger_angle), 0.0])
+        return np.array([0.0, 0.0, 1.0])
 
 
-class PickPlaceExpert:
-    """Closed-loop scripted expert for one episode of a LIBERO pick-and-place task.
+def orientation_action(eef_mat: np.ndarray, approach: np.ndarray, fingers: np.ndarray) -> tuple[np.ndarray, float]:
+    """(world-frame axis-angle action (3,), twist error in rad) turning the hand onto a pose.
+
+    The hand's approach axis (`eef_mat`'s third column) is tilted onto `approach`, and the hand is
+    twisted about it until the fingers' closing axis (the first column; symmetric, so mod pi) lies
+    along `fingers`. Pointing straight down, the twist is a turn about world z.
+    """
+    tilt = np.cross(eef_mat[:, 2], approach)
+    closing = eef_mat[:, 0] - (eef_mat[:, 0] @ approach) * approach
+    twist = np.arctan2(np.cross(closing, fingers) @ approach, closing @ fingers)
+    twist = (twist + np.pi / 2) % np.pi - np.pi / 2
+    return TILT_GAIN * tilt + YAW_GAIN * twist * approach, float(twist)
+
+
+class Skill:
+    """One primitive: a plan of waypoints followed with clipped proportional steps.
 
     `env` is LIBERO's problem env (`LiberoEnv._env.env`, a robosuite env with `sim`, `objects_dict`,
-    `object_sites_dict`, `parsed_problem`). Call `act(eef_pos, eef_mat)` each step; it returns the 7-D action.
+    `object_sites_dict`, `parsed_problem`). Call `act(eef_pos, eef_mat)` each step; it returns the 7-D
+    action. Subclasses write `_make_plan` (built at the first step, from the scene as it is then).
     """
-
-    approach_height = 0.10
-    lift_height = 0.18
-    place_clearance = 0.02  # gap between the held object's bottom and the target's top at release
-    max_regrasps = 2
 
     def __init__(self, env) -> None:
         self.env = env
-        self.goal = parse_goal(env.parsed_problem["goal_state"])
-        if self.goal.obj not in env.objects_dict:
-            raise UnsupportedTaskError(f"{self.goal.obj} is a fixture, not a movable object")
         self.plan: list[Waypoint] | None = None
-        self.index = 0
-        self.steps_in_waypoint = 0
-        self.held_for = 0
-        self.regrasps = 0
+        self.index = self.steps_in_waypoint = self.held_for = 0
+
+    def _make_plan(self) -> list[Waypoint]:
+        raise NotImplementedError
+
+    def _restart(self, plan: list[Waypoint] | None) -> None:
+        self.plan, self.index, self.steps_in_waypoint, self.held_for = plan, 0, 0, 0
+
+    def _aim(self, wp: Waypoint, eef: np.ndarray) -> np.ndarray | None:
+        """Where the end effector goes for `wp` now; None when the skill re-planned or gave up instead."""
+        return wp.position.copy()
 
     # --- poses ---------------------------------------------------------------------------------------
     def _body_id(self, name: str) -> int:
@@ -101,6 +149,58 @@ class PickPlaceExpert:
             site = self.env.object_sites_dict[name]
             return np.array(self.env.sim.data.get_site_xpos(site.name))
         raise UnsupportedTaskError(f"no body or site named {name}")
+
+    # --- control -------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        """True once the plan is finished or given up."""
+        return self.plan is not None and self.index >= len(self.plan)
+
+    def act(self, eef: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
+        """(7,) action for the end effector at `eef` (3,) with orientation matrix `eef_mat` (3, 3)."""
+        if self.plan is None:
+            self.plan = self._make_plan()
+        action = np.zeros(7, dtype=np.float32)
+        if self.done:
+            action[6] = GRIPPER_OPEN
+            return action
+        wp = self.plan[self.index]
+        if wp.offset is not None and self.steps_in_waypoint == 0:
+            wp.position = eef + wp.offset
+        goal = self._aim(wp, eef)
+        if goal is None:
+            return self.act(eef, eef_mat)
+        error = goal - eef
+        action[:3] = np.clip(POSITION_GAIN * error, -wp.speed, wp.speed)
+        turn, yaw_error = orientation_action(eef_mat, wp.approach, wp.fingers())
+        action[3:6] = np.clip(turn, -1.0, 1.0)
+        action[6] = wp.gripper
+        self.steps_in_waypoint += 1
+        aligned = abs(yaw_error) < 0.1 and eef_mat[:, 2] @ wp.approach > 0.98
+        reached = np.linalg.norm(error) <= wp.tolerance and aligned
+        if reached:
+            self.held_for += 1
+        finished = wp.until is not None and wp.until()
+        if finished or (reached and self.held_for > wp.hold_steps) or self.steps_in_waypoint >= wp.max_steps:
+            self.index += 1
+            self.steps_in_waypoint = self.held_for = 0
+        return action
+
+
+class PickPlaceExpert(Skill):
+    """Pick `goal.obj` and put it on / in `goal.target` (by default the task's single On / In goal)."""
+
+    approach_height = 0.10
+    lift_height = 0.18
+    place_clearance = 0.02  # gap between the held object's bottom and the target's top at release
+    max_regrasps = 2
+
+    def __init__(self, env, goal: Goal | None = None) -> None:
+        super().__init__(env)
+        self.goal = goal or parse_goal(env.parsed_problem["goal_state"])
+        if self.goal.obj not in env.objects_dict:
+            raise UnsupportedTaskError(f"{self.goal.obj} is a fixture, not a movable object")
+        self.regrasps = 0
 
     def _geom_extent(self, name: str) -> tuple[float, float, float]:
         """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame.
@@ -223,7 +323,7 @@ class PickPlaceExpert:
             wp(grasp + np.array([0, 0, self.approach_height]), GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
             wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
-            wp(grasp + np.array([0, 0, 0.04]), GRIPPER_CLOSED, tolerance=0.01, max_steps=25, slow=True),
+            wp(grasp + np.array([0, 0, 0.04]), GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
             wp([grasp[0], grasp[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
             wp([*place_xy, carry_z], GRIPPER_CLOSED, tolerance=0.01, max_steps=80, carry=True),
             wp([*place_xy, release_z], GRIPPER_CLOSED, tolerance=0.008, max_steps=50, carry=True),
@@ -231,56 +331,281 @@ class PickPlaceExpert:
             wp([*place_xy, carry_z], GRIPPER_OPEN, tolerance=0.02, max_steps=40),
         ]
 
-    @property
-    def done(self) -> bool:
-        """True once the plan is finished or given up (the episode should have succeeded by then)."""
-        return self.plan is not None and self.index >= len(self.plan)
-
     def _holding(self, eef: np.ndarray) -> bool:
         """The picked object is within reach of the fingers (it came up with them)."""
         return float(np.linalg.norm(self.position(self.goal.obj) - eef)) < 0.12
 
-    def act(self, eef: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
-        """(7,) action for the end effector at `eef` (3,) with orientation matrix `eef_mat` (3, 3).
+    def _aim(self, wp: Waypoint, eef: np.ndarray) -> np.ndarray | None:
+        """While carrying, the object (not the hand) is aimed at the target, as it may slip in the fingers.
 
-        A grasp that lost the object (seen while carrying) is planned again from the object's new pose,
-        at most `max_regrasps` times; then the expert gives up (`done`), and the episode fails.
+        A grasp that lost the object is planned again from the object's new pose, at most `max_regrasps`
+        times; then the skill gives up (`done`), and the episode fails.
         """
-        if self.plan is None:
-            self.plan = self._make_plan()
-        action = np.zeros(7, dtype=np.float32)
-        if self.done:
-            action[6] = GRIPPER_OPEN
-            return action
-        wp = self.plan[self.index]
         goal = wp.position.copy()
-        if wp.carry:
-            if not self._holding(eef):
-                if self.regrasps >= self.max_regrasps:
-                    self.index = len(self.plan)
-                    return self.act(eef, eef_mat)
+        if not wp.carry:
+            return goal
+        if not self._holding(eef):
+            if self.regrasps >= self.max_regrasps:
+                self.index = len(self.plan)
+            else:
                 self.regrasps += 1
-                self.plan, self.index, self.steps_in_waypoint, self.held_for = self._make_plan(), 0, 0, 0
-                return self.act(eef, eef_mat)
-            # the object may slip in the fingers: aim the object, not the hand, at the target
-            held = self.position(self.goal.obj) - eef
-            goal[:2] = self.position(self.goal.target)[:2] - held[:2]
-        error = goal - eef
-        limit = 0.25 if wp.slow else 1.0
-        action[:3] = np.clip(POSITION_GAIN * error, -limit, limit)
-        # orientation (world-frame axis-angle deltas): keep the approach axis (third column) pointing down,
-        # and turn about z so the fingers (first column; symmetric, so mod pi) close along the chosen direction
-        tilt = np.cross(eef_mat[:, 2], np.array([0.0, 0.0, -1.0]))
-        current = np.arctan2(eef_mat[1, 0], eef_mat[0, 0])
-        yaw_error = (wp.finger_angle - current + np.pi / 2) % np.pi - np.pi / 2
-        action[3:5] = np.clip(TILT_GAIN * tilt[:2], -1.0, 1.0)
-        action[5] = np.clip(YAW_GAIN * yaw_error, -1.0, 1.0)
-        action[6] = wp.gripper
-        self.steps_in_waypoint += 1
-        reached = np.linalg.norm(error) <= wp.tolerance and abs(yaw_error) < 0.1
-        if reached:
-            self.held_for += 1
-        if (reached and self.held_for > wp.hold_steps) or self.steps_in_waypoint >= wp.max_steps:
-            self.index += 1
-            self.steps_in_waypoint = self.held_for = 0
+                self._restart(self._make_plan())
+            return None
+        held = self.position(self.goal.obj) - eef
+        goal[:2] = self.position(self.goal.target)[:2] - held[:2]
+        return goal
+
+
+# --- articulated fixtures ------------------------------------------------------------------------------
+class Articulated(Skill):
+    """A primitive that moves one joint of a fixture until LIBERO's own test of that joint holds.
+
+    `fixture` is LIBERO's fixture object (its `is_open` / `is_close` / `turn_on` / `turn_off` test one
+    joint position, and `object_properties["articulation"]` holds the ranges those tests use); `joint`
+    the joint's name in the model. `_holds()` asks LIBERO's test on `sim.data.qpos`.
+    """
+
+    def __init__(self, env, fixture, joint: str, relation: str) -> None:
+        super().__init__(env)
+        self.fixture, self.joint, self.relation = fixture, joint, relation
+        self.joint_id = env.sim.model.joint_name2id(joint)
+
+    def qpos(self) -> float:
+        return float(self.env.sim.data.qpos[self.env.sim.model.get_joint_qpos_addr(self.joint)])
+
+    def _holds(self) -> bool:
+        test = {"open": "is_open", "close": "is_close", "turnon": "turn_on", "turnoff": "turn_off"}[self.relation]
+        return bool(getattr(self.fixture, test)(self.qpos()))
+
+    def _range_mean(self, kind: str) -> float:
+        return float(np.mean(self.fixture.object_properties["articulation"][f"default_{kind}_ranges"]))
+
+    def _sense(self, towards: str, away: str) -> float:
+        """+1 when reaching the `towards` range raises the joint position, else -1."""
+        return float(np.sign(self._range_mean(towards) - self._range_mean(away)))
+
+    def _axis(self) -> np.ndarray:
+        return np.array(self.env.sim.data.xaxis[self.joint_id])
+
+    def _anchor(self) -> np.ndarray:
+        return np.array(self.env.sim.data.xanchor[self.joint_id])
+
+    def _moving_geoms(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(world centre, world half extents) of each collision geom of the body the joint moves."""
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        body = model.jnt_bodyid[self.joint_id]
+        boxes = []
+        for g in range(model.ngeom):
+            if model.geom_bodyid[g] != body or model.geom_contype[g] == 0:
+                continue
+            rotation = data.geom_xmat[g].reshape(3, 3)
+            centre = data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3]
+            boxes.append((centre, np.abs(rotation) @ model.geom_aabb[g][3:]))
+        return boxes
+
+
+class DrawerSkill(Articulated):
+    """Open or close a drawer (a slide joint) by its handle, the front-most box of the drawer's body.
+
+    Open: above the handle the hand turns horizontal, pointing into the cabinet with the fingers one
+    above the other, comes down in front of the handle and straight in, closes on the handle, pulls
+    straight out until LIBERO's `is_open` holds, lets go and backs off (from above, so that it does not
+    sweep the table on the way; an object right in front of the drawer is still in the way).
+    Close: the closed fingers, pointing down, come down in front of the handle and push the drawer in
+    until `is_close` holds, then rise.
+    """
+
+    def _pull_direction(self) -> np.ndarray:
+        """Unit world direction the drawer moves when opening."""
+        return self._sense("open", "close") * self._axis()
+
+    def _handle(self, pull: np.ndarray) -> tuple[np.ndarray, float]:
+        """(centre (3,), half depth along `pull`) of the drawer's box farthest out along `pull`."""
+        centre, half = max(self._moving_geoms(), key=lambda box: float(box[0] @ pull))
+        return centre, float(np.abs(pull) @ half)
+
+    def _make_plan(self) -> list[Waypoint]:
+        if self._holds():
+            return []
+        pull = self._pull_direction()
+        handle, depth = self._handle(pull)
+        return self._pull_plan(pull, handle, depth) if self.relation == "open" else self._push_plan(pull, handle, depth)
+
+    def _pull_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
+        travel = abs(self._range_mean("open") - self.qpos()) + 0.02  # a little past the middle of "open"
+
+        def wp(position, gripper, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), gripper, approach=-pull, **kw)
+
+        front = handle + pull * (depth + 0.015)  # the fingertips (1.2 cm ahead of the pads) just clear of it
+        return [
+            wp(front + UP * 0.12, GRIPPER_OPEN, tolerance=0.015, max_steps=100),  # above, turned horizontal
+            wp(front, GRIPPER_OPEN, tolerance=0.006, max_steps=60),  # straight down in front of the handle
+            wp(handle, GRIPPER_OPEN, tolerance=0.005, max_steps=40),  # in: the pads above and below the handle
+            wp(handle, GRIPPER_CLOSED, tolerance=1.0, hold_steps=12),
+            wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=120, speed=0.3, until=self._holds),
+            wp(handle, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
+            wp(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=pull * 0.10),
+        ]
+
+    def _push_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
+        start = handle + pull * (depth + 0.03)  # the closed fingertips 3 cm in front of the handle
+        travel = abs(self.qpos()) + 0.03
+        angle = float(np.arctan2(pull[1], pull[0]))
+
+        def wp(position, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=angle, **kw)
+
+        return [
+            wp(start + UP * 0.10, tolerance=0.01, max_steps=100),
+            wp(start, tolerance=0.006, max_steps=60),
+            wp(start - pull * travel, tolerance=0.005, max_steps=120, speed=0.5, until=self._holds),
+            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.12),
+        ]
+
+
+class KnobSkill(Articulated):
+    """Turn the stove on or off: the closed fingers push one end of the knob's grip around its hinge.
+
+    The grip runs along the knob body's local y (flat_stove.xml). The fingers come down 3 cm behind one
+    end of it (behind: against the turning sense), then sweep along a circle about the hinge until
+    LIBERO's `turn_on` (or `turn_off`) holds, and rise.
+    """
+
+    radius = 0.035  # from the hinge to where the fingers push the grip
+
+    def _make_plan(self) -> list[Waypoint]:
+        if self._holds():
+            return []
+        turn = self._sense("turnon", "turnoff") if self.relation == "turnon" else self._sense("turnoff", "turnon")
+        turn *= float(np.sign(self._axis()[2]))  # +1: counter-clockwise seen from above
+        body = self.env.sim.model._model.jnt_bodyid[self.joint_id]
+        grip = self.env.sim.data.body_xmat[body].reshape(3, 3)[:, 1]
+        grip = grip / np.linalg.norm(grip[:2])
+        centre = self._anchor()
+        top = max(float(c[2] + h[2]) for c, h in self._moving_geoms())
+        z = top - 0.012  # the pads' middle 1.2 cm below the knob's top
+        base = float(np.arctan2(grip[1], grip[0]))
+
+        def on_circle(angle: float, behind: float = 0.0) -> np.ndarray:
+            radial = np.array([np.cos(base + angle), np.sin(base + angle), 0.0])
+            tangent = np.array([-radial[1], radial[0], 0.0]) * turn
+            return np.array([centre[0], centre[1], z]) + self.radius * radial - behind * tangent
+
+        start = on_circle(0.0, behind=0.03)
+
+        def wp(position, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=base, **kw)
+
+        sweep = [
+            wp(on_circle(turn * a), tolerance=0.006, max_steps=40, speed=0.4, until=self._holds) for a in (0.5, 1.0)
+        ]
+        return [
+            wp(start + np.array([0, 0, 0.10]), tolerance=0.01, max_steps=100),
+            wp(start, tolerance=0.005, max_steps=60),
+            *sweep,
+            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.10),
+        ]
+
+
+class DoorSkill(Articulated):
+    """Close a hinged door (the microwave's): the closed fingers push its outer face near the free edge
+    along a circle about the hinge until LIBERO's `is_close` holds, then back off and rise."""
+
+    def _make_plan(self) -> list[Waypoint]:
+        if self._holds():
+            return []
+        turn = self._sense("close", "open") * float(np.sign(self._axis()[2]))  # +1: counter-clockwise from above
+        hinge = self._anchor()
+        free_end = max((c for c, _ in self._moving_geoms()), key=lambda c: float(np.linalg.norm(c[:2] - hinge[:2])))
+        reach = 0.75 * float(np.linalg.norm(free_end[:2] - hinge[:2]))
+        now = float(np.arctan2(*(free_end - hinge)[1::-1]))
+        remaining = abs(self._range_mean("close") - self.qpos()) + 0.15
+
+        def on_door(angle: float, outside: float = 0.0) -> np.ndarray:
+            radial = np.array([np.cos(angle), np.sin(angle), 0.0])
+            push = np.array([-radial[1], radial[0], 0.0]) * turn
+            return np.array([hinge[0], hinge[1], hinge[2]]) + reach * radial - outside * push
+
+        start = on_door(now, outside=0.04)
+
+        def wp(position, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=now, **kw)
+
+        steps = max(2, int(np.ceil(remaining / 0.3)))
+        sweep = [
+            wp(on_door(now + turn * remaining * k / steps), tolerance=0.01, max_steps=40, speed=0.5, until=self._holds)
+            for k in range(1, steps + 1)
+        ]
+        return [
+            wp(start + np.array([0, 0, 0.12]), tolerance=0.01, max_steps=100),
+            wp(start, tolerance=0.008, max_steps=60),
+            *sweep,
+            wp(start, tolerance=0.02, max_steps=30, offset=UP * 0.12),
+        ]
+
+
+def _joint_of(env, name: str) -> tuple[object, str]:
+    """(LIBERO fixture, its one joint) for a fixture region (a drawer) or a fixture with one joint."""
+    if name in env.object_sites_dict and getattr(env.object_sites_dict[name], "parent_name", None):
+        site = env.object_sites_dict[name]
+        fixture, joints = env.get_object(site.parent_name), list(site.joints)
+    elif name in getattr(env, "fixtures_dict", {}):
+        fixture, joints = env.get_object(name), list(env.get_object(name).joints)
+    else:
+        raise UnsupportedTaskError(f"{name} is no fixture or fixture region")
+    if len(joints) != 1:
+        raise UnsupportedTaskError(f"{name} has {len(joints)} joints, not one")
+    return fixture, joints[0]
+
+
+def primitives_for(env, goal: Goal) -> list[Skill]:
+    """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
+    something in it), else UnsupportedTaskError naming why."""
+    import mujoco
+
+    if goal.relation in ("on", "in"):
+        before: list[Skill] = []
+        site = env.object_sites_dict.get(goal.target)
+        if goal.relation == "in" and site is not None and getattr(site, "joints", None):
+            before = primitives_for(env, Goal("open", goal.target))  # empty plan if it is open already
+        return [*before, PickPlaceExpert(env, goal)]
+    fixture, joint = _joint_of(env, goal.obj)
+    kind = env.sim.model._model.jnt_type[env.sim.model.joint_name2id(joint)]
+    if goal.relation in ("turnon", "turnoff"):
+        if kind != mujoco.mjtJoint.mjJNT_HINGE or not hasattr(fixture, "turn_on"):
+            raise UnsupportedTaskError(f"{goal.obj} has no knob to turn")
+        return [KnobSkill(env, fixture, joint, goal.relation)]
+    if kind == mujoco.mjtJoint.mjJNT_SLIDE:
+        return [DrawerSkill(env, fixture, joint, goal.relation)]
+    if kind == mujoco.mjtJoint.mjJNT_HINGE and goal.relation == "close":
+        return [DoorSkill(env, fixture, joint, goal.relation)]
+    raise UnsupportedTaskError(f"no primitive to {goal.relation} {goal.obj} (a door is only closed, not opened)")
+
+
+class TaskExpert:
+    """The scripted expert for a whole LIBERO task: the primitives of each goal predicate, one after another.
+
+    Built from `env.parsed_problem["goal_state"]` (see `parse_goals`); raises UnsupportedTaskError when a
+    predicate has no primitive. `act(eef, eef_mat)` each step; `done` once the last primitive is.
+    """
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.goals = parse_goals(env.parsed_problem["goal_state"])
+        self.primitives = [p for goal in self.goals for p in primitives_for(env, goal)]
+        self.current = 0
+
+    @property
+    def done(self) -> bool:
+        return self.current >= len(self.primitives)
+
+    def act(self, eef: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
+        while not self.done:
+            action = self.primitives[self.current].act(eef, eef_mat)
+            if not self.primitives[self.current].done:
+                return action
+            self.current += 1  # a primitive whose plan is empty (already holds) or just ended: the next one
+        action = np.zeros(7, dtype=np.float32)
+        action[6] = GRIPPER_OPEN
         return action
