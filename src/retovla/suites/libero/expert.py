@@ -390,6 +390,10 @@ class Articulated(Skill):
     def _anchor(self) -> np.ndarray:
         return np.array(self.env.sim.data.xanchor[self.joint_id])
 
+    def _robot_base(self) -> np.ndarray:
+        model = self.env.sim.model
+        return np.array(self.env.sim.data.body_xpos[model.body_name2id(self.env.robots[0].robot_model.root_body)])
+
     def _moving_geoms(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(world centre, world half extents) of each collision geom of the body the joint moves."""
         model, data = self.env.sim.model._model, self.env.sim.data._data
@@ -465,14 +469,14 @@ class DrawerSkill(Articulated):
 
 
 class KnobSkill(Articulated):
-    """Turn the stove on or off: the closed fingers push one end of the knob's grip around its hinge.
+    """Turn the stove on or off as a hand turns a knob: grasp its grip over the hinge, twist the wrist.
 
-    The grip runs along the knob body's local y (flat_stove.xml). The fingers come down 3 cm behind one
-    end of it (behind: against the turning sense), then sweep along a circle about the hinge until
-    LIBERO's `turn_on` (or `turn_off`) holds, and rise.
+    The grip is a bar along the knob body's local y (flat_stove.xml), 2.4 cm wide, on a low base. The
+    open hand comes down over the hinge with the fingers closing across the bar, closes on it, and turns
+    about the (vertical) hinge axis until LIBERO's `turn_on` (or `turn_off`) holds; then lets go and rises.
     """
 
-    radius = 0.035  # from the hinge to where the fingers push the grip
+    twist = 0.9  # rad the wrist turns at most (LIBERO's "on" starts at 0.5)
 
     def _make_plan(self) -> list[Waypoint]:
         if self._holds():
@@ -481,30 +485,21 @@ class KnobSkill(Articulated):
         turn *= float(np.sign(self._axis()[2]))  # +1: counter-clockwise seen from above
         body = self.env.sim.model._model.jnt_bodyid[self.joint_id]
         grip = self.env.sim.data.body_xmat[body].reshape(3, 3)[:, 1]
-        grip = grip / np.linalg.norm(grip[:2])
-        centre = self._anchor()
+        across = float(np.arctan2(grip[1], grip[0])) + np.pi / 2
         top = max(float(c[2] + h[2]) for c, h in self._moving_geoms())
-        z = top - 0.012  # the pads' middle 1.2 cm below the knob's top
-        base = float(np.arctan2(grip[1], grip[0]))
+        # the pads' lower edge (0.5 cm below the end effector) 2.3 cm down the grip, the fingertips above the base
+        grasp = np.array([*self._anchor()[:2], top - 0.018])
 
-        def on_circle(angle: float, behind: float = 0.0) -> np.ndarray:
-            radial = np.array([np.cos(base + angle), np.sin(base + angle), 0.0])
-            tangent = np.array([-radial[1], radial[0], 0.0]) * turn
-            return np.array([centre[0], centre[1], z]) + self.radius * radial - behind * tangent
+        def wp(position, gripper, angle=across, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
-        start = on_circle(0.0, behind=0.03)
-
-        def wp(position, **kw) -> Waypoint:
-            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=base, **kw)
-
-        sweep = [
-            wp(on_circle(turn * a), tolerance=0.006, max_steps=40, speed=0.4, until=self._holds) for a in (0.5, 1.0)
-        ]
         return [
-            wp(start + np.array([0, 0, 0.10]), tolerance=0.01, max_steps=100),
-            wp(start, tolerance=0.005, max_steps=60),
-            *sweep,
-            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.10),
+            wp(grasp + UP * 0.10, GRIPPER_OPEN, tolerance=0.008, max_steps=100),
+            wp(grasp, GRIPPER_OPEN, tolerance=0.005, max_steps=60, speed=0.5),
+            wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=12),
+            wp(grasp, GRIPPER_CLOSED, angle=across + turn * self.twist, max_steps=60, until=self._holds),
+            wp(grasp, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
+            wp(grasp, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=UP * 0.10),
         ]
 
 
