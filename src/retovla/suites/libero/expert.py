@@ -447,9 +447,11 @@ class DrawerSkill(Articulated):
             wp(front, GRIPPER_OPEN, tolerance=0.006, max_steps=60),  # straight down in front of the handle
             wp(handle, GRIPPER_OPEN, tolerance=0.005, max_steps=40),  # in: the pads above and below the handle
             wp(handle, GRIPPER_CLOSED, tolerance=1.0, hold_steps=12),
-            wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=120, speed=0.3, until=self._holds),
+            wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=90, speed=0.5, until=self._holds),
             wp(handle, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
-            wp(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=pull * 0.10),
+            wp(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=pull * 0.08),
+            # turn pointing down again here, clear of the drawer, not while sweeping over the table later
+            Waypoint(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=UP * 0.08),
         ]
 
     def _push_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
@@ -578,6 +580,18 @@ def primitives_for(env, goal: Goal) -> list[Skill]:
     raise UnsupportedTaskError(f"no primitive to {goal.relation} {goal.obj} (a door is only closed, not opened)")
 
 
+class HomeSkill(Skill):
+    """Back to where the hand started the episode, pointing down (after a horizontal grasp, whose arm
+    posture would otherwise swing the arm's wrist into the scene on the way to the next primitive)."""
+
+    def __init__(self, env, home: Callable[[], np.ndarray]) -> None:
+        super().__init__(env)
+        self.home = home
+
+    def _make_plan(self) -> list[Waypoint]:
+        return [Waypoint(self.home(), GRIPPER_OPEN, tolerance=0.03, max_steps=40)]
+
+
 class TaskExpert:
     """The scripted expert for a whole LIBERO task: the primitives of each goal predicate, one after another.
 
@@ -588,7 +602,13 @@ class TaskExpert:
     def __init__(self, env) -> None:
         self.env = env
         self.goals = parse_goals(env.parsed_problem["goal_state"])
-        self.primitives = [p for goal in self.goals for p in primitives_for(env, goal)]
+        self.start: np.ndarray | None = None  # the hand's position at the first step
+        self.primitives = []
+        for goal in self.goals:
+            for primitive in primitives_for(env, goal):
+                self.primitives.append(primitive)
+                if isinstance(primitive, DrawerSkill) and primitive.relation == "open":
+                    self.primitives.append(HomeSkill(env, lambda: self.start))
         self.current = 0
 
     @property
@@ -596,6 +616,8 @@ class TaskExpert:
         return self.current >= len(self.primitives)
 
     def act(self, eef: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
+        if self.start is None:
+            self.start = np.array(eef, dtype=float)
         while not self.done:
             action = self.primitives[self.current].act(eef, eef_mat)
             if not self.primitives[self.current].done:
