@@ -1,0 +1,93 @@
+"""The LIBERO expert's goal sequencing and primitives: parsing without a simulator, one drawer in the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from retovla.suites.libero.env import SUITES, make_env, task_goals
+from retovla.suites.libero.expert import (
+    DOWN,
+    Goal,
+    TaskExpert,
+    UnsupportedTaskError,
+    orientation_action,
+    parse_goals,
+)
+
+
+def test_a_close_is_done_after_the_placement_it_would_shut_out():
+    # libero_10/3 "put the black bowl in the bottom drawer of the cabinet and close it" lists the Close first
+    goal = [["close", "white_cabinet_1_bottom_region"], ["in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"]]
+    assert parse_goals(goal) == [
+        Goal("in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"),
+        Goal("close", "white_cabinet_1_bottom_region"),
+    ]
+
+
+def test_other_predicates_keep_the_bddl_order():
+    goal = [["TurnOn", "flat_stove_1"], ["On", "moka_pot_1", "flat_stove_1_cook_region"]]
+    assert parse_goals(goal) == [Goal("turnon", "flat_stove_1"), Goal("on", "moka_pot_1", "flat_stove_1_cook_region")]
+
+
+@pytest.mark.parametrize("goal", [[["up", "wine_bottle_1"]], [["on", "plate_1"]], [["open", "a", "b"]], []])
+def test_a_predicate_without_a_primitive_is_refused_by_name(goal):
+    with pytest.raises(UnsupportedTaskError, match=r"no primitive|empty"):
+        parse_goals(goal)
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_every_goal_of_the_four_suites_parses(suite):
+    """Read from the tasks' BDDL files by LIBERO's parser (no simulator): each predicate has a primitive."""
+    for goal in task_goals(suite):
+        parsed = parse_goals(goal)
+        assert len(parsed) == len(goal) and all(g.relation in ("on", "in", "open", "close", "turnon") for g in parsed)
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def test_pointing_down_the_orientation_action_is_the_tilt_and_yaw_of_before():
+    """The pick-and-place expert's measured rates came from the tilt/yaw rule; the general rule equals it there."""
+    rng = np.random.default_rng(0)
+    hand_down = np.diag([1.0, -1.0, -1.0])  # fingers along x, pointing down
+    for _ in range(20):
+        mat = _rotation(rng.normal(size=3), 0.2) @ _rotation(np.array([0, 0, 1.0]), rng.uniform(-3, 3)) @ hand_down
+        angle = rng.uniform(-np.pi, np.pi)
+        turn, _ = orientation_action(mat, DOWN, np.array([np.cos(angle), np.sin(angle), 0.0]))
+        tilt = np.cross(mat[:, 2], DOWN)
+        yaw = (angle - np.arctan2(mat[1, 0], mat[0, 0]) + np.pi / 2) % np.pi - np.pi / 2
+        np.testing.assert_allclose(turn, [2.0 * tilt[0], 2.0 * tilt[1], 3.0 * yaw], atol=1e-9)
+
+
+def test_a_horizontal_target_tilts_the_hand_towards_it_and_twists_about_it():
+    hand_down = np.diag([1.0, -1.0, -1.0])  # fingers closing along x
+    into_cabinet = np.array([0.0, -1.0, 0.0])
+    # turning the approach axis (-z) onto -y is a negative rotation about +x; the fingers stay along x
+    turn, twist = orientation_action(hand_down, into_cabinet, np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(turn, [-2.0, 0.0, 0.0], atol=1e-9)
+    assert twist == 0.0
+    # fingers wanted 0.3 rad further about the approach axis: the twist is about that axis
+    wanted = _rotation(into_cabinet, 0.3) @ np.array([1.0, 0.0, 0.0])
+    turn, twist = orientation_action(hand_down, into_cabinet, wanted)
+    assert twist == pytest.approx(0.3)
+    np.testing.assert_allclose(turn, [-2.0, 0.0, 0.0] + 3.0 * 0.3 * into_cabinet, atol=1e-9)
+
+
+def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
+    """libero_goal/0 "open the middle drawer of the cabinet", from LIBERO's random placement (training seed 3)."""
+    env = make_env("libero_goal", 0, image_size=48, init_states=False, fast_render=True)
+    obs, _ = env.reset(seed=3)
+    expert = TaskExpert(env.problem)
+    opened = False
+    for _ in range(env._max_episode_steps):
+        eef = obs["robot_state"]["eef"]
+        obs, _, _, _, info = env.step(expert.act(eef["pos"], eef["mat"]))
+        if info["is_success"]:
+            opened = bool(env.problem._check_success())  # LIBERO's own predicate, asked directly
+            break
+    env.close()
+    assert opened
