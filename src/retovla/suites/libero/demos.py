@@ -11,8 +11,8 @@ Frames are built by LeRobot's own evaluation pipeline (`preprocess_observation`,
 
 Episodes start from LIBERO's random placement with the training seeds `TRAIN_SEED_BASE + i`, never
 from the 50 benchmark init states used for evaluation. Only episodes that LIBERO's own predicate
-scores as successful are kept; a task the expert can not do (not one On/In goal) is skipped and
-reported, never faked. The executed action adds N(0, action_noise) to the arm dimensions (DART-style
+scores as successful are kept; a task the expert can not do (a goal predicate with no primitive) is
+skipped and reported, never faked. The executed action adds N(0, action_noise) to the arm dimensions (DART-style
 coverage of off-path states); the recorded action is the expert's.
 """
 

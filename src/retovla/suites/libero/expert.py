@@ -1,18 +1,32 @@
-"""A scripted pick-and-place expert for LIBERO, driven by the task's own BDDL goal.
+"""A scripted expert for LIBERO, driven by the task's own BDDL goal: one primitive per goal predicate.
 
-The expert reads what to move and where from the task, never from its language: the goal
-`(On <object> <target>)` or `(In <object> <target>)` in `parsed_problem["goal_state"]` names both,
-their poses come from `sim.data.body_xpos`, and success is LIBERO's own predicate
-(`env.check_success()`). Tasks whose goal is anything else (open a drawer, turn on the stove, two
-goals at once) are refused with `UnsupportedTaskError`, so no demonstration is faked.
+The expert reads what to do from the task, never from its language: `parsed_problem["goal_state"]`
+holds one or more predicates (LIBERO's `On`, `In`, `Open`, `Close`, `TurnOn`, `TurnOff`; LIBERO-10
+has two or three), done one after another by `TaskExpert` (`parse_goals` does a `Close` last, since a
+drawer closed first would shut out what goes in). Poses come from the simulator (`sim.data`), a
+joint's state from `sim.data.qpos` judged by LIBERO's own test of that joint (`is_open`, `turn_on`,
+...), and success is LIBERO's own predicate over the whole goal (`env.check_success()`). A predicate
+with no primitive (`Up`, opening a hinged door) raises `UnsupportedTaskError`, so no demonstration is
+faked. The primitives:
+
+- `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
+  first opens it.
+- `DrawerSkill`: `Open` / `Close` of a drawer (a slide joint): the hand, turned horizontal, grasps the
+  handle (the drawer's front-most box) from the front and pulls; closing pushes the handle.
+- `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
+  twists the wrist.
+- `DoorSkill`: `Close` of a hinged door (the microwave's): closed fingers push the door round its hinge.
+- `HomeSkill`: back to the start pose after a horizontal grasp, before the next primitive.
 
 Control: OSC_POSE deltas at 20 Hz, a[0:3] = position (the controller moves at most 0.05 m per unit),
-a[3:6] = world-frame axis-angle (a[3:5] keep the hand pointing straight down, a[5] turns it about z
-so the fingers close along the chosen direction), a[6] = gripper (-1 open, +1 close). The plan is a
-list of waypoints (above the grasp, down, close, a slow first lift, up, above the target, down, open,
-up), each followed with a clipped proportional step until the end effector is within tolerance;
-while carrying, the object (not the hand) is aimed at the target; an object lost on the way is
-grasped again from where it lies (twice at most).
+a[3:6] = world-frame axis-angle that tilts the hand's approach axis onto the waypoint's (straight
+down, or horizontal for a drawer's handle) and twists it about that axis so the fingers close along
+the chosen direction (`orientation_action`), a[6] = gripper (-1 open, +1 close). Each primitive is a
+list of waypoints, each followed with a clipped proportional step until the end effector is within
+tolerance, a step limit runs out, or (for a joint) LIBERO's test of the joint holds. Pick-and-place:
+above the grasp, down, close, a slow first lift, up, above the target, down, open, up; while carrying,
+the object (not the hand) is aimed at the target; an object lost on the way is grasped again from where
+it lies (twice at most).
 
 Grasps: candidates are scored by ray casts over the fingertips' and the hand's footprint (a finger or
 the palm landing on other geometry disqualifies a candidate). A bowl is taken by its rim, on one of
