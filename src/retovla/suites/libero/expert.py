@@ -570,6 +570,28 @@ def _joint_of(env, name: str) -> tuple[object, str]:
     return fixture, joints[0]
 
 
+def _under_a_roof(env, region: str) -> bool:
+    """A ray straight up from the region's centre meets its own fixture within 0.3 m (a microwave's
+    inside, not a basket's or a caddy's): the pick-and-place expert, which lowers objects from above,
+    can not get there."""
+    import mujoco
+
+    site = env.object_sites_dict[region]
+    parent = getattr(site, "parent_name", None)
+    if parent is None or parent not in env.obj_body_id:
+        return False
+    model, data = env.sim.model._model, env.sim.data._data
+    geom = np.zeros(1, dtype=np.int32)
+    start = np.array(env.sim.data.get_site_xpos(site.name))
+    dist = mujoco.mj_ray(model, data, start, np.array([0.0, 0.0, 1.0]), None, 1, -1, geom)
+    if dist < 0 or dist > 0.3 or geom[0] < 0:
+        return False
+    body, root = model.geom_bodyid[geom[0]], env.obj_body_id[parent]
+    while body not in (0, root):
+        body = model.body_parentid[body]
+    return body == root
+
+
 def primitives_for(env, goal: Goal) -> list[Skill]:
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
     something in it), else UnsupportedTaskError naming why."""
@@ -580,6 +602,9 @@ def primitives_for(env, goal: Goal) -> list[Skill]:
         site = env.object_sites_dict.get(goal.target)
         if goal.relation == "in" and site is not None and getattr(site, "joints", None):
             before = primitives_for(env, Goal("open", goal.target))  # empty plan if it is open already
+        elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
+            why = "lies under its fixture's roof: putting something in from the side has no primitive"
+            raise UnsupportedTaskError(f"{goal.target} {why}")
         return [*before, PickPlaceExpert(env, goal)]
     fixture, joint = _joint_of(env, goal.obj)
     kind = env.sim.model._model.jnt_type[env.sim.model.joint_name2id(joint)]
