@@ -6,8 +6,8 @@ has two or three), done one after another by `TaskExpert` (`parse_goals` does a 
 drawer closed first would shut out what goes in). Poses come from the simulator (`sim.data`), a
 joint's state from `sim.data.qpos` judged by LIBERO's own test of that joint (`is_open`, `turn_on`,
 ...), and success is LIBERO's own predicate over the whole goal (`env.check_success()`). A predicate
-with no primitive (`Up`, opening a hinged door) raises `UnsupportedTaskError`, so no demonstration is
-faked. The primitives:
+with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as the microwave's) raises
+`UnsupportedTaskError`, so no demonstration is faked. The primitives:
 
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
   first opens it.
@@ -15,7 +15,6 @@ faked. The primitives:
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
   twists the wrist.
-- `DoorSkill`: `Close` of a hinged door (the microwave's): closed fingers push the door round its hinge.
 - `HomeSkill`: back to the start pose after a horizontal grasp, before the next primitive.
 
 Control: OSC_POSE deltas at 20 Hz, a[0:3] = position (the controller moves at most 0.05 m per unit),
@@ -519,43 +518,6 @@ class KnobSkill(Articulated):
         ]
 
 
-class DoorSkill(Articulated):
-    """Close a hinged door (the microwave's): the closed fingers push its outer face near the free edge
-    along a circle about the hinge until LIBERO's `is_close` holds, then back off and rise."""
-
-    def _make_plan(self) -> list[Waypoint]:
-        if self._holds():
-            return []
-        turn = self._sense("close", "open") * float(np.sign(self._axis()[2]))  # +1: counter-clockwise from above
-        hinge = self._anchor()
-        free_end = max((c for c, _ in self._moving_geoms()), key=lambda c: float(np.linalg.norm(c[:2] - hinge[:2])))
-        reach = 0.75 * float(np.linalg.norm(free_end[:2] - hinge[:2]))
-        now = float(np.arctan2(*(free_end - hinge)[1::-1]))
-        remaining = abs(self._range_mean("close") - self.qpos()) + 0.15
-
-        def on_door(angle: float, outside: float = 0.0) -> np.ndarray:
-            radial = np.array([np.cos(angle), np.sin(angle), 0.0])
-            push = np.array([-radial[1], radial[0], 0.0]) * turn
-            return np.array([hinge[0], hinge[1], hinge[2]]) + reach * radial - outside * push
-
-        start = on_door(now, outside=0.04)
-
-        def wp(position, **kw) -> Waypoint:
-            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=now, **kw)
-
-        steps = max(2, int(np.ceil(remaining / 0.3)))
-        sweep = [
-            wp(on_door(now + turn * remaining * k / steps), tolerance=0.01, max_steps=40, speed=0.5, until=self._holds)
-            for k in range(1, steps + 1)
-        ]
-        return [
-            wp(start + np.array([0, 0, 0.12]), tolerance=0.01, max_steps=100),
-            wp(start, tolerance=0.008, max_steps=60),
-            *sweep,
-            wp(start, tolerance=0.02, max_steps=30, offset=UP * 0.12),
-        ]
-
-
 def _joint_of(env, name: str) -> tuple[object, str]:
     """(LIBERO fixture, its one joint) for a fixture region (a drawer) or a fixture with one joint."""
     if name in env.object_sites_dict and getattr(env.object_sites_dict[name], "parent_name", None):
@@ -614,9 +576,7 @@ def primitives_for(env, goal: Goal) -> list[Skill]:
         return [KnobSkill(env, fixture, joint, goal.relation)]
     if kind == mujoco.mjtJoint.mjJNT_SLIDE:
         return [DrawerSkill(env, fixture, joint, goal.relation)]
-    if kind == mujoco.mjtJoint.mjJNT_HINGE and goal.relation == "close":
-        return [DoorSkill(env, fixture, joint, goal.relation)]
-    raise UnsupportedTaskError(f"no primitive to {goal.relation} {goal.obj} (a door is only closed, not opened)")
+    raise UnsupportedTaskError(f"no primitive to {goal.relation} {goal.obj} (a hinged door)")
 
 
 class HomeSkill(Skill):
