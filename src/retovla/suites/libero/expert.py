@@ -208,12 +208,14 @@ class PickPlaceExpert(Skill):
     place_clearance = 0.02  # gap between the held object's bottom and the target's top at release
     max_regrasps = 2
 
-    def __init__(self, env, goal: Goal | None = None) -> None:
+    def __init__(self, env, goal: Goal | None = None, slot: int = 0, share: int = 1) -> None:
         super().__init__(env)
         self.goal = goal or parse_goal(env.parsed_problem["goal_state"])
+        self.slot, self.share = slot, share  # this object's place among `share` going on one region
         if self.goal.obj not in env.objects_dict:
             raise UnsupportedTaskError(f"{self.goal.obj} is a fixture, not a movable object")
         self.regrasps = 0
+        self.spot = np.zeros(2)  # where in the target region the object goes, from the region's centre
 
     def _geom_extent(self, name: str) -> tuple[float, float, float]:
         """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame.
@@ -327,7 +329,8 @@ class PickPlaceExpert(Skill):
         # release height: object bottom `place_clearance` above the target's top
         release_z = target_top + self.place_clearance + (grasp[2] - obj_bottom)
         carry_z = max(release_z, grasp[2]) + self.lift_height
-        place_xy = target[:2] - offset[:2]
+        self.spot = self._spot()
+        place_xy = target[:2] + self.spot - offset[:2]
 
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
@@ -343,6 +346,19 @@ class PickPlaceExpert(Skill):
             wp([*place_xy, release_z], GRIPPER_OPEN, tolerance=1.0, hold_steps=8),
             wp([*place_xy, carry_z], GRIPPER_OPEN, tolerance=0.02, max_steps=40),
         ]
+
+    def _spot(self) -> np.ndarray:
+        """Offset (2,) from the target's centre to put the object at: 0, or when `share` objects go on
+        one region (LIBERO-10's two moka pots on the stove), the `slot`-th of `share` points spread over
+        the middle 60 % of the region along world x (what LIBERO's On tests is the object's position
+        inside the region)."""
+        site = self.env.object_sites_dict.get(self.goal.target)
+        if self.share < 2 or site is None or self.goal.target in self.env.obj_body_id:
+            return np.zeros(2)
+        sim = self.env.sim
+        site_id = sim.model.site_name2id(site.name)
+        half_x = (np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id])[0]
+        return np.array([0.6 * half_x * (2 * self.slot / (self.share - 1) - 1), 0.0])
 
     def _holding(self, eef: np.ndarray) -> bool:
         """The picked object is within reach of the fingers (it came up with them)."""
@@ -365,7 +381,7 @@ class PickPlaceExpert(Skill):
                 self._restart(self._make_plan())
             return None
         held = self.position(self.goal.obj) - eef
-        goal[:2] = self.position(self.goal.target)[:2] - held[:2]
+        goal[:2] = self.position(self.goal.target)[:2] + self.spot - held[:2]
         return goal
 
 
@@ -554,9 +570,10 @@ def _under_a_roof(env, region: str) -> bool:
     return body == root
 
 
-def primitives_for(env, goal: Goal) -> list[Skill]:
+def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -> list[Skill]:
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
-    something in it), else UnsupportedTaskError naming why."""
+    something in it), else UnsupportedTaskError naming why. `goals`: all of the task's, so that objects
+    going on one region get places side by side."""
     import mujoco
 
     if goal.relation in ("on", "in"):
@@ -567,7 +584,9 @@ def primitives_for(env, goal: Goal) -> list[Skill]:
         elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
             why = "lies under its fixture's roof: putting something in from the side has no primitive"
             raise UnsupportedTaskError(f"{goal.target} {why}")
-        return [*before, PickPlaceExpert(env, goal)]
+        sharing = [g for g in goals if g.relation == "on" and g.target == goal.target] if goal.relation == "on" else []
+        slot = sharing.index(goal) if len(sharing) > 1 else 0
+        return [*before, PickPlaceExpert(env, goal, slot=slot, share=max(1, len(sharing)))]
     fixture, joint = _joint_of(env, goal.obj)
     kind = env.sim.model._model.jnt_type[env.sim.model.joint_name2id(joint)]
     if goal.relation in ("turnon", "turnoff"):
@@ -604,7 +623,7 @@ class TaskExpert:
         self.start: np.ndarray | None = None  # the hand's position at the first step
         self.primitives = []
         for goal in self.goals:
-            for primitive in primitives_for(env, goal):
+            for primitive in primitives_for(env, goal, self.goals):
                 self.primitives.append(primitive)
                 if isinstance(primitive, DrawerSkill) and primitive.relation == "open":
                     self.primitives.append(HomeSkill(env, lambda: self.start))
