@@ -12,7 +12,7 @@ with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as t
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
   first opens it.
 - `DrawerSkill`: `Open` / `Close` of a drawer (a slide joint): the hand, turned horizontal, grasps the
-  handle (the drawer's front-most box) from the front and pulls; closing pushes the handle.
+  handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
   twists the wrist.
 - `HomeSkill`: back to the start pose after a horizontal grasp, before the next primitive.
@@ -105,10 +105,11 @@ class Waypoint:
     until: Callable[[], bool] | None = None  # move on as soon as this holds (a joint far enough)
     offset: np.ndarray | None = None  # instead of `position`: this far from where the hand is when it starts
     approach: np.ndarray = field(default_factory=DOWN.copy)  # where the hand points (horizontal: fingers along z)
+    level_fingers: bool = False  # a horizontal hand's fingers close along `finger_angle`, not along z
 
     def fingers(self) -> np.ndarray:
-        """Direction the fingers close along: `finger_angle` in the xy plane, or z when the hand is horizontal."""
-        if abs(self.approach[2]) > 0.9:
+        """Direction the fingers close along: `finger_angle` in the xy plane, or z for a horizontal hand."""
+        if abs(self.approach[2]) > 0.9 or self.level_fingers:
             return np.array([np.cos(self.finger_angle), np.sin(self.finger_angle), 0.0])
         return np.array([0.0, 0.0, 1.0])
 
@@ -444,8 +445,8 @@ class DrawerSkill(Articulated):
     above the other, comes down in front of the handle and straight in, closes on the handle, pulls
     straight out until LIBERO's `is_open` holds, lets go and backs off (from above, so that it does not
     sweep the table on the way; an object right in front of the drawer is still in the way).
-    Close: the closed fingers, pointing down, come down in front of the handle and push the drawer in
-    until `is_close` holds, then rise.
+    Close: the hand, horizontal again but with the closed fingers side by side, comes down in front of
+    the handle and pushes the drawer in until `is_close` holds, then backs off.
     """
 
     def _pull_direction(self) -> np.ndarray:
@@ -484,18 +485,29 @@ class DrawerSkill(Articulated):
         ]
 
     def _push_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
-        start = handle + pull * (depth + 0.03)  # the closed fingertips 3 cm in front of the handle
+        # the hand horizontal, pointing into the cabinet, fingers closed and side by side (its 7 cm thick
+        # side vertical, so it fits between the table and the drawer above); the fingertips (1.3 cm ahead
+        # of the end effector) start 3 cm in front of the handle, 1 cm above its middle
+        start = handle + pull * (depth + 0.043) + UP * 0.01
         travel = abs(self.qpos()) + 0.03
-        angle = float(np.arctan2(pull[1], pull[0]))
+        across = float(np.arctan2(pull[1], pull[0])) + np.pi / 2
 
         def wp(position, **kw) -> Waypoint:
-            return Waypoint(np.asarray(position, dtype=float), GRIPPER_CLOSED, finger_angle=angle, **kw)
+            return Waypoint(
+                np.asarray(position, dtype=float),
+                GRIPPER_CLOSED,
+                finger_angle=across,
+                approach=-pull,
+                level_fingers=True,
+                **kw,
+            )
 
         return [
-            wp(start + UP * 0.10, tolerance=0.01, max_steps=100),
+            wp(start + UP * 0.12, tolerance=0.015, max_steps=100),
             wp(start, tolerance=0.006, max_steps=60),
             wp(start - pull * travel, tolerance=0.005, max_steps=120, speed=0.5, until=self._holds),
-            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.12),
+            wp(start, tolerance=0.02, max_steps=30, offset=pull * 0.08),
+            Waypoint(start, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=UP * 0.08),  # turn down again
         ]
 
 
@@ -625,7 +637,7 @@ class TaskExpert:
         for goal in self.goals:
             for primitive in primitives_for(env, goal, self.goals):
                 self.primitives.append(primitive)
-                if isinstance(primitive, DrawerSkill) and primitive.relation == "open":
+                if isinstance(primitive, DrawerSkill):
                     self.primitives.append(HomeSkill(env, lambda: self.start))
         self.current = 0
 
