@@ -349,17 +349,37 @@ class PickPlaceExpert(Skill):
         ]
 
     def _spot(self) -> np.ndarray:
-        """Offset (2,) from the target's centre to put the object at: 0, or when `share` objects go on
-        one region (LIBERO-10's two moka pots on the stove), the `slot`-th of `share` points spread over
-        the middle 60 % of the region along world x (what LIBERO's On tests is the object's position
-        inside the region)."""
+        """Offset (2,) from the target's centre to put the object at: 0; in a drawer, the middle of its
+        part open to the sky; when `share` objects go on one region (LIBERO-10's two moka pots on the
+        stove), the `slot`-th of `share` points spread over the middle 60 % of the region along world x
+        (what LIBERO's On and In test is the object's position inside the region)."""
         site = self.env.object_sites_dict.get(self.goal.target)
-        if self.share < 2 or site is None or self.goal.target in self.env.obj_body_id:
+        if site is None or self.goal.target in self.env.obj_body_id:
             return np.zeros(2)
         sim = self.env.sim
         site_id = sim.model.site_name2id(site.name)
-        half_x = (np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id])[0]
-        return np.array([0.6 * half_x * (2 * self.slot / (self.share - 1) - 1), 0.0])
+        half = np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id]
+        if getattr(site, "joints", None):
+            return self._open_part(np.array(sim.data.site_xpos[site_id]), half)
+        if self.share < 2:
+            return np.zeros(2)
+        return np.array([0.6 * half[0] * (2 * self.slot / (self.share - 1) - 1), 0.0])
+
+    def _open_part(self, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+        """Offset (2,) from a drawer region's centre to the middle of its part open to the sky: rays cast
+        up from a 9 x 9 grid over the region's top; those that meet nothing within 0.3 m (not the drawer
+        above) count. An open bottom drawer shows only its front part under the drawer above it."""
+        import mujoco
+
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        geom, free = np.zeros(1, dtype=np.int32), []
+        for fx in np.linspace(-0.9, 0.9, 9):
+            for fy in np.linspace(-0.9, 0.9, 9):
+                start = centre + np.array([fx * half[0], fy * half[1], half[2]])
+                dist = mujoco.mj_ray(model, data, start, UP, None, 1, -1, geom)
+                if dist < 0 or dist > 0.3:
+                    free.append(start[:2] - centre[:2])
+        return np.mean(free, axis=0) if free else np.zeros(2)
 
     def _holding(self, eef: np.ndarray) -> bool:
         """The picked object is within reach of the fingers (it came up with them)."""
@@ -445,8 +465,8 @@ class DrawerSkill(Articulated):
     above the other, comes down in front of the handle and straight in, closes on the handle, pulls
     straight out until LIBERO's `is_open` holds, lets go and backs off (from above, so that it does not
     sweep the table on the way; an object right in front of the drawer is still in the way).
-    Close: the hand, horizontal again but with the closed fingers side by side, comes down in front of
-    the handle and pushes the drawer in until `is_close` holds, then backs off.
+    Close: the closed fingers side by side along the handle, the hand tipped towards the cabinet, come
+    down in front of the handle and push the drawer in until `is_close` holds, then back off.
     """
 
     def _pull_direction(self) -> np.ndarray:
@@ -485,29 +505,24 @@ class DrawerSkill(Articulated):
         ]
 
     def _push_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
-        # the hand horizontal, pointing into the cabinet, fingers closed and side by side (its 7 cm thick
-        # side vertical, so it fits between the table and the drawer above); the fingertips (1.3 cm ahead
-        # of the end effector) start 3 cm in front of the handle, 1 cm above its middle
-        start = handle + pull * (depth + 0.043) + UP * 0.01
+        # the closed fingers side by side along the handle, the hand pointing down but tipped 40 degrees
+        # towards the cabinet: upright, its body would reach 2.5 cm past the fingertips into the drawer
+        # above before this one is in; tipped, the fingertips lead. They start 3 cm in front of the handle.
+        tip = np.radians(40.0)
+        approach = np.cos(tip) * DOWN - np.sin(tip) * pull
+        start = handle + pull * (depth + 0.03) + UP * 0.01
         travel = abs(self.qpos()) + 0.03
-        across = float(np.arctan2(pull[1], pull[0])) + np.pi / 2
+        along = float(np.arctan2(pull[1], pull[0])) + np.pi / 2
 
         def wp(position, **kw) -> Waypoint:
-            return Waypoint(
-                np.asarray(position, dtype=float),
-                GRIPPER_CLOSED,
-                finger_angle=across,
-                approach=-pull,
-                level_fingers=True,
-                **kw,
-            )
+            position = np.asarray(position, dtype=float)
+            return Waypoint(position, GRIPPER_CLOSED, finger_angle=along, approach=approach, level_fingers=True, **kw)
 
         return [
-            wp(start + UP * 0.12, tolerance=0.015, max_steps=100),
+            wp(start + UP * 0.10, tolerance=0.01, max_steps=100),
             wp(start, tolerance=0.006, max_steps=60),
             wp(start - pull * travel, tolerance=0.005, max_steps=120, speed=0.5, until=self._holds),
-            wp(start, tolerance=0.02, max_steps=30, offset=pull * 0.08),
-            Waypoint(start, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=UP * 0.08),  # turn down again
+            wp(start, tolerance=0.02, max_steps=30, offset=pull * 0.05 + UP * 0.10),
         ]
 
 
@@ -637,7 +652,7 @@ class TaskExpert:
         for goal in self.goals:
             for primitive in primitives_for(env, goal, self.goals):
                 self.primitives.append(primitive)
-                if isinstance(primitive, DrawerSkill):
+                if isinstance(primitive, DrawerSkill) and primitive.relation == "open":
                     self.primitives.append(HomeSkill(env, lambda: self.start))
         self.current = 0
 
