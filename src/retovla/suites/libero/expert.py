@@ -440,10 +440,6 @@ class Articulated(Skill):
     def _anchor(self) -> np.ndarray:
         return np.array(self.env.sim.data.xanchor[self.joint_id])
 
-    def _robot_base(self) -> np.ndarray:
-        model = self.env.sim.model
-        return np.array(self.env.sim.data.body_xpos[model.body_name2id(self.env.robots[0].robot_model.root_body)])
-
     def _moving_geoms(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(world centre, world half extents) of each collision geom of the body the joint moves."""
         model, data = self.env.sim.model._model, self.env.sim.data._data
