@@ -244,6 +244,7 @@ def test_main_job_with_the_query_gate_end_to_end(tmp_path):
     assert sum("--policy.register_gate=query" in line for line in commands) == 1  # K=0 trained without a gate
     text = report.read_text()
     assert "## Success rates: SmolVLA vs RetoVLA (K=2, query gate)" in text
+    assert "## Checkpoints: the last only" in text and "## Checkpoints: last and best" not in text  # val_episodes 0
     assert json.loads((report.parent / "summary.json").read_text())["comparisons"].keys() == {"2_query"}
     gates = checkpoint_gates(json.loads((run / "done.json").read_text()))
     assert sorted(gates) == [1, 2, 3, 4] and all(0 < g < 1 for g in gates.values())

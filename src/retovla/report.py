@@ -470,7 +470,15 @@ def _checkpoint_section(
     from .checkpoints import plot_validation, validation_table
 
     if not all("best" in r for r in runs):
-        return []
+        return [
+            "## Checkpoints: the last only",
+            "",
+            "This run evaluated no checkpoint on validation starts (`val_episodes` 0), so every figure above is "
+            "the last checkpoint's and no best checkpoint was chosen; `--val-episodes N` evaluates every saved "
+            "checkpoint on N validation starts per task and adds each policy's best (the paper compares best "
+            "checkpoints).",
+            "",
+        ]
     tasks, best_runs = suite.tasks(), [{**r, "eval": r["best"]["eval"]} for r in runs]
     episodes = len(next(iter(runs[0]["validation"].values()))["episodes"]) // len(tasks)
     lines = [
