@@ -109,13 +109,30 @@ def test_gate_curve_is_logged(minimal_run):
     assert "register_gate" not in base
 
 
-def test_rerun_reuses_every_finished_phase(minimal_run):
+def test_rerun_reuses_every_finished_phase(minimal_run, monkeypatch):
+    """Also when the folder is named relative to the current one (a finished training was once wiped that way)."""
     settings, out, _ = minimal_run
     before = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
     evals = {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("*.json")}
     run_experiment(settings, out)
+    monkeypatch.chdir(out.parent)
+    run_experiment(settings, Path(out.name))
     assert before and {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")} == before
     assert {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("*.json")} == evals
+
+
+def test_recorded_commands_compare_folders_as_absolute_paths(tmp_path, monkeypatch):
+    from retovla.experiment import same_command, same_spec
+
+    monkeypatch.chdir(tmp_path)
+    recorded = ["-m", "x", f"--dataset.root={tmp_path}/runs/d", f"--output_dir={tmp_path}/runs/t", "--steps=3"]
+    relative = ["-m", "x", "--dataset.root=runs/d", "--output_dir=runs/./t", "--steps=3"]
+    assert same_command(recorded, relative)
+    assert not same_command(recorded, [*relative[:-1], "--steps=4"])  # a setting that changed is a new run
+    assert not same_command(recorded, ["-m", "x", "--dataset.root=runs/e", *relative[3:]])
+    spec = {"checkpoint": f"{tmp_path}/runs/t/last", "trained": recorded, "episodes": 2}
+    assert same_spec(spec, {"checkpoint": "runs/t/last", "trained": relative, "episodes": 2})
+    assert not same_spec(spec, {"checkpoint": "runs/t/last", "trained": relative, "episodes": 3})
 
 
 def test_interrupted_training_resumes_from_its_last_checkpoint(minimal_run, tiny_vlm):

@@ -240,11 +240,11 @@ def train(
     done = run / "done.json"
     if done.is_file() and not fresh:
         record = json.loads(done.read_text())
-        if record["command"] == args[1:]:
+        if same_command(record["command"], args[1:]):
             return record
     last = run / "lerobot" / "checkpoints" / "last" / "pretrained_model"
     resume = (last / "train_config.json").is_file() and not fresh and (run / "command.json").is_file()
-    resume = resume and json.loads((run / "command.json").read_text()) == args[1:]
+    resume = resume and same_command(json.loads((run / "command.json").read_text()), args[1:])
     if resume:
         step = json.loads((last.parent / "training_state" / "training_step.json").read_text())["step"]
         command = [*entry, f"--config_path={last / 'train_config.json'}", "--resume=true"]
@@ -269,6 +269,31 @@ def train(
     return record
 
 
+#: lerobot-train arguments that name folders: a relative and an absolute spelling of one folder are one run
+PATH_ARGUMENTS = ("--dataset.root", "--output_dir", "--policy.vlm_model_name", "--config_path")
+
+
+def same_command(recorded: list[str], args: list[str]) -> bool:
+    """Whether a recorded lerobot-train command is `args`, with folder arguments compared as absolute paths
+    (relative ones against the current folder), so `--out runs/x` and `--out $PWD/runs/x` reuse one training."""
+
+    def absolute(arg: str) -> str:
+        key, sep, value = arg.partition("=")
+        return f"{key}={Path(value).resolve()}" if sep and key in PATH_ARGUMENTS else arg
+
+    return [absolute(a) for a in recorded] == [absolute(a) for a in args]
+
+
+def same_spec(cached: dict, spec: dict) -> bool:
+    """Whether a cached evaluation's spec is `spec`, its checkpoint folder and training command compared as
+    absolute paths (`same_command`)."""
+    cached, spec = dict(cached), dict(spec)
+    if not same_command(cached.pop("trained", []), spec.pop("trained", [])):
+        return False
+    checkpoints = [str(Path(s.pop("checkpoint", "")).resolve()) for s in (cached, spec)]
+    return checkpoints[0] == checkpoints[1] and cached == spec
+
+
 def evaluate_run(
     s: ExperimentSettings, suite: Suite, checkpoint: str, record: dict, path: Path, run: EvalRun, fresh: bool = False
 ) -> dict:
@@ -280,7 +305,7 @@ def evaluate_run(
     spec["noise"] = "seeded per batch"  # the grid of `Suite.batches` (results before it seeded per task)
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
-        if cached.get("spec") == spec:
+        if same_spec(cached.get("spec", {}), spec):
             return cached
     results = evaluate_checkpoint(suite, PolicySource(checkpoint, s.n_action_steps, s.device), run, s.eval_workers)
     results["spec"] = spec
@@ -330,7 +355,7 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
     """Run (or resume) every phase and write the report; return the report's path."""
     from .report import write_report
 
-    out = Path(out)
+    out = Path(out).resolve()  # every recorded command names absolute folders
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     suite, arms = s.make_suite(), s.arms()
