@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from retovla.suites.libero.demos import run_expert_episode
 from retovla.suites.libero.env import SUITES, make_env, task_goals
 from retovla.suites.libero.expert import (
     DOWN,
     Goal,
-    TaskExpert,
     UnsupportedTaskError,
     orientation_action,
     parse_goals,
@@ -80,14 +80,8 @@ def test_a_horizontal_target_tilts_the_hand_towards_it_and_twists_about_it():
 def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
     """libero_goal/0 "open the middle drawer of the cabinet", from LIBERO's random placement (training seed 3)."""
     env = make_env("libero_goal", 0, image_size=48, init_states=False, fast_render=True)
-    obs, _ = env.reset(seed=3)
-    expert = TaskExpert(env.problem)
-    opened = False
-    for _ in range(env._max_episode_steps):
-        eef = obs["robot_state"]["eef"]
-        obs, _, _, _, info = env.step(expert.act(eef["pos"], eef["mat"]))
-        if info["is_success"]:
-            opened = bool(env.problem._check_success())  # LIBERO's own predicate, asked directly
-            break
-    env.close()
-    assert opened
+    try:
+        _, _, success, _ = run_expert_episode(env, seed=3)  # the generator's own episode loop (TaskExpert)
+        assert success and env.problem._check_success()  # LIBERO's own predicate, asked directly
+    finally:
+        env.close()
