@@ -154,6 +154,8 @@ def test_the_reports_paper_scale_section_is_its_suites():
     sim, toy = (_paper_scale_lines(settings, get_suite(spec))[0] for spec in ("sim", "toy"))
     assert "`retovla recipe --suite sim`" in sim and "docs/sim.md" in sim and "--suite libero`" not in sim
     assert "Unity's MuJoCo engine" in sim and "LIBERO Spatial, Object, Goal and 10" not in sim
+    assert "Table III is a multiple of 2%" in sim and "init states" not in sim  # its own evaluation row
     # a suite without a recipe: the paper's benchmark's data and recipe
     assert "`retovla recipe --suite libero`" in toy and "LIBERO Spatial, Object, Goal and 10" in toy
     assert "`libero:libero_10`" in toy and "docs/libero.md" in toy
+    assert "LIBERO has 50 fixed init states per task" in toy

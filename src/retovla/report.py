@@ -318,8 +318,7 @@ PAPER_SCALE_ROWS = (
     ("execution horizon", "n_action_steps {horizon}",
      "not stated; LeRobot's LIBERO docs recommend 10 for SmolVLA (docs/libero.md, GPU recipe)"),
     ("evaluation", "{eval} held-out episodes per task, {seeds} seed(s)",
-     "trials per task not stated (every per-task rate is a multiple of 2%, as 50 trials give; LIBERO has 50 "
-     "fixed init states per task)"),
+     "{paper_evaluation}"),
 )  # fmt: skip
 
 PAPER_SCALE = (
@@ -540,6 +539,7 @@ def _paper_scale_lines(s, suite) -> list[str]:
             seeds=len(s.seeds),
             horizon=s.n_action_steps,
             paper_data=suite.paper_data,
+            paper_evaluation=suite.paper_evaluation,
             recipe=_recipe_paragraph(suite),
         )
     ]

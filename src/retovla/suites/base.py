@@ -12,6 +12,7 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
   Suite.gpu_target()                          optional: the paper-scale GPU comparison's data and evaluation
                                               (`retovla recipe`; default None: the suite has none)
   Suite.paper_data                            the paper's side of the report's data row (default: LIBERO's)
+  Suite.paper_evaluation                      the paper's side of its evaluation row (default: LIBERO's)
 
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
@@ -140,6 +141,11 @@ class Suite(ABC):
     #: benchmark, LIBERO, unless the suite reproduces another of its experiments)
     paper_data: str = (
         "LIBERO Spatial, Object, Goal and 10; image size not stated (SmolVLA's default in LeRobot pads to 512 px)"
+    )
+    #: how the paper evaluated that benchmark, the report's "evaluation" row beside `paper_data`
+    paper_evaluation: str = (
+        "trials per task not stated (every per-task rate in the appendix tables is a multiple of 2%, as "
+        "50 trials give; LIBERO has 50 fixed init states per task)"
     )
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):

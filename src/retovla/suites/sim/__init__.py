@@ -54,6 +54,10 @@ class SimSuite(Suite):
         '(section IV-A, "Custom Simulation Environment"), the five tasks of Table III; how many demonstrations, '
         "how they were made and the image size are not stated"
     )
+    paper_evaluation = (
+        "trials per task not stated (every rate in Table III is a multiple of 2%, as 50 trials give); how the "
+        "starts were drawn is not stated"
+    )
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         from .env import check_cameras
