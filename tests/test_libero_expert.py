@@ -1,4 +1,5 @@
-"""The LIBERO expert's goal sequencing and primitives: parsing without a simulator, one drawer in the simulator."""
+"""The LIBERO expert's goal sequencing and primitives: parsing without a simulator; in the simulator a drawer, a knob
+and a LIBERO-10 two-predicate goal."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from retovla.suites.libero.env import SUITES, make_env, task_goals
 from retovla.suites.libero.expert import (
     DOWN,
     Goal,
+    TaskExpert,
     UnsupportedTaskError,
     orientation_action,
     parse_goals,
@@ -83,5 +85,24 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
     try:
         _, _, success, _ = run_expert_episode(env, seed=3)  # the generator's own episode loop (TaskExpert)
         assert success and env.problem._check_success()  # LIBERO's own predicate, asked directly
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "suite, task, seed, primitives",
+    [
+        ("libero_goal", 7, 0, ["KnobSkill"]),  # "turn on the stove": the knob primitive alone
+        # a LIBERO-10 two-predicate goal end to end: the knob, then a pick-and-place onto the stove it lit
+        ("libero_10", 2, 1, ["KnobSkill", "PickPlaceExpert"]),
+    ],
+)
+def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):
+    """From LIBERO's random placement (a training seed); success is LIBERO's own predicate, all goals at once."""
+    env = make_env(suite, task, image_size=48, init_states=False, fast_render=True)
+    try:
+        _, _, success, _ = run_expert_episode(env, seed=seed)
+        assert success and env.problem._check_success()
+        assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
     finally:
         env.close()
