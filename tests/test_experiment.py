@@ -152,6 +152,39 @@ def test_interrupted_training_resumes_from_its_last_checkpoint(minimal_run, tiny
     assert "resume=True" in resumed.read_text().replace("'resume': True", "resume=True")
 
 
+def test_finished_results_outlive_their_checkpoints(minimal_run):
+    """With the checkpoints gone (deleted to save disk, or a run's records carried to another machine) a rerun
+    reuses every evaluation and writes the same comparisons and gate values; an evaluation not made yet names
+    the missing checkpoint and the fix, and nothing saved is lost."""
+    from dataclasses import replace
+
+    settings, out, report = minimal_run
+    done = out / "train" / "seed0" / "k2" / "done.json"
+    record = json.loads(done.read_text())
+    assert set(record["saved"]) == set(record["gates"]) == {"1", "2", "3", "4"}  # every saved checkpoint
+    done.write_text(json.dumps({k: v for k, v in record.items() if k not in ("saved", "gates")}))
+    run_experiment(settings, out)  # a record of before gets its checkpoints' steps and gates while they exist
+    assert json.loads(done.read_text())["gates"] == record["gates"]
+    summary, text = json.loads((report.parent / "summary.json").read_text()), report.read_text()
+    gate_lines = [line for line in text.splitlines() if line.startswith("- RetoVLA (K=2), seed 0: step 1: ")]
+    evals = {p: p.read_bytes() for p in (out / "eval").rglob("*.json")}
+    hidden = [
+        folder.rename(folder.with_name("hidden")) for folder in (out / "train").glob("seed0/*/lerobot/checkpoints")
+    ]
+    try:
+        run_experiment(settings, out)
+        again = json.loads((report.parent / "summary.json").read_text())
+        assert again["comparisons"] == summary["comparisons"]
+        assert again["comparisons_best_on_validation"] == summary["comparisons_best_on_validation"]
+        assert len(gate_lines) == 1 and gate_lines[0] in report.read_text()
+        with pytest.raises(FileNotFoundError, match=r"is gone and .* Restore the checkpoint, or pass --fresh"):
+            run_experiment(replace(settings, eval_episodes=settings.eval_episodes + 1), out)
+        assert {p: p.read_bytes() for p in (out / "eval").rglob("*.json")} == evals
+    finally:
+        for folder in hidden:
+            folder.rename(folder.with_name("checkpoints"))
+
+
 def test_register_count_ablation_table(tmp_path):
     """Several K: one comparison per K against K=0, and the appendix's ablation table and plot."""
     settings = preset("minimal", registers=(0, 2, 4), eval_episodes=1, val_episodes=0)

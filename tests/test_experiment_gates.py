@@ -14,8 +14,9 @@ import pytest
 
 from retovla import experiment
 from retovla.arms import Arm, parse_arm, parse_gates, plan_arms
+from retovla.checkpoints import checkpoint_gates
 from retovla.experiment import policy_fields, preset, run_experiment, train
-from retovla.report import checkpoint_gates, plot_curves, write_report
+from retovla.report import plot_curves, write_report
 
 GATES = ("scalar", "logit", "query")
 

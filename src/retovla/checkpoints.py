@@ -10,7 +10,10 @@ picked (ties: the later step), and the report gives the test-split comparison fo
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+import numpy as np
 
 from .arms import DEFAULT_GATE, run_arm
 
@@ -23,6 +26,46 @@ def saved_checkpoints(lerobot_dir: str | Path) -> dict[int, Path]:
         if folder.name.isdigit() and (model / "config.json").is_file():
             found[int(folder.name)] = model
     return found
+
+
+GATE_LOGIT = "model.register_injection.gate.logit"  # g ("scalar", "logit")
+QUERY_BIAS = re.compile(r"model\.register_injection\.gate\.proj\.\d+\.bias")  # every layer's b_l ("query")
+
+
+def checkpoint_gates(record: dict) -> dict[int, float]:
+    """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals); for the query
+    gate the mean over layers of sigmoid(b_l), the value the log shows (a token with w_l . x_i = 0)."""
+    from safetensors import safe_open
+
+    folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
+    gates = {}
+    for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
+        with safe_open(str(weights), "pt") as f:
+            names = [n for n in f.keys() if n == GATE_LOGIT or QUERY_BIAS.fullmatch(n)]  # noqa: SIM118 (safe_open: keys() only)
+            logits = [f.get_tensor(n).float().reshape(-1)[0].item() for n in names]
+        if logits:
+            gates[int(weights.parents[1].name)] = float(np.mean([1 / (1 + np.exp(-g)) for g in logits]))
+    return gates
+
+
+def record_checkpoints(record: dict) -> dict:
+    """`record` (a training's done.json) with what the report and the evaluations need of its checkpoints:
+    "saved" {step: pretrained_model folder} and "gates" {step: sigmoid(g)}. Recorded when the training ends,
+    so its finished evaluations and its report outlive the checkpoints (deleted to save disk, or a run's
+    records carried to another machine); a record without them gets them while the checkpoints exist."""
+    if "saved" not in record:
+        saved = saved_checkpoints(Path(record["checkpoint"]).parents[2])
+        gates = checkpoint_gates(record)
+        record = record | {"saved": {str(s): str(m) for s, m in saved.items()}}
+        record |= {"gates": {str(s): g for s, g in gates.items()}}
+    return record
+
+
+def recorded_gates(record: dict) -> dict[int, float]:
+    """{step: sigmoid(g)} of a training record (`record_checkpoints`), read from its checkpoints if it has none."""
+    if "gates" in record:
+        return {int(step): gate for step, gate in record["gates"].items()}
+    return checkpoint_gates(record)
 
 
 def success_rate(results: dict) -> float:

@@ -6,6 +6,8 @@ under `out/` that is reused when it was finished with the same settings:
 
   data/<suite key>/           scripted-expert demonstrations (LeRobotDataset)    retovla_generation.json = done
   train/seed<s>/<arm>/        lerobot-train output (checkpoints every steps/4)   done.json = done
+                              (done.json records each checkpoint's step and sigmoid(g): finished
+                              evaluations and the report need no checkpoint, so they outlive deleted ones)
   eval/seed<s>/<arm>.json     the last checkpoint on the suite's held-out test starts  the file = done
   eval/seed<s>/<arm>_validation_step<N>.json   every saved checkpoint on the validation starts
   eval/seed<s>/<arm>_best.json the best checkpoint on validation, on the test starts (when it is not the last)
@@ -29,6 +31,7 @@ from pathlib import Path
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
+from .checkpoints import record_checkpoints
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
 from .training import TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
@@ -241,6 +244,9 @@ def train(
     if done.is_file() and not fresh:
         record = json.loads(done.read_text())
         if same_command(record["command"], args[1:]):
+            if "saved" not in record:  # a record of before: its checkpoints' steps and gates added
+                record = record_checkpoints(record)
+                done.write_text(json.dumps(record, indent=2))
             return record
     last = run / "lerobot" / "checkpoints" / "last" / "pretrained_model"
     resume = (last / "train_config.json").is_file() and not fresh and (run / "command.json").is_file()
@@ -265,6 +271,7 @@ def train(
         "log_freq": log_freq,
         "logs": [str(p) for p in logs],
     }
+    record = record_checkpoints(record)
     done.write_text(json.dumps(record, indent=2))
     return record
 
@@ -306,7 +313,12 @@ def evaluate_run(
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if same_spec(cached.get("spec", {}), spec):
-            return cached
+            return cached  # whether or not the checkpoint is still there
+    if not (Path(checkpoint) / "config.json").is_file():
+        raise FileNotFoundError(
+            f"The checkpoint {checkpoint} is gone and {path} holds no evaluation of it with these settings. "
+            "Restore the checkpoint, or pass --fresh to train again."
+        )
     results = evaluate_checkpoint(suite, PolicySource(checkpoint, s.n_action_steps, s.device), run, s.eval_workers)
     results["spec"] = spec
     save_results(results, path)
@@ -329,7 +341,7 @@ def evaluate_policy(
 ) -> dict:
     """The last checkpoint on the test split; with `val_episodes`, every saved checkpoint on the validation
     split and the best of them (`checkpoints.best_step`) on the test split too."""
-    from .checkpoints import best_step, saved_checkpoints
+    from .checkpoints import best_step
 
     arm = Arm(k, gate)
     folder, name, stem = out / "eval" / f"seed{seed}", f"seed {seed} {_progress_name(arm)}", arm.name
@@ -338,7 +350,7 @@ def evaluate_policy(
     entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"{stem}.json", test, fresh)
     if not s.val_episodes:
         return entry
-    saved = saved_checkpoints(Path(record["checkpoint"]).parents[2])
+    saved = {int(step): model for step, model in record["saved"].items()}  # recorded: the files may be gone
     val = replace(test, episodes=s.val_episodes, split="validation", progress=f"validation {name}")
     validation = {
         step: evaluate_run(s, suite, str(model), record, folder / f"{stem}_validation_step{step}.json", val, fresh)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .arms import DEFAULT_GATE, Arm, run_arm
+from .checkpoints import recorded_gates
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
@@ -44,26 +45,6 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
                 if found:
                     curves[name][step] = float(found.group(1))
     return dict(curves)
-
-
-GATE_LOGIT = "model.register_injection.gate.logit"  # g ("scalar", "logit")
-QUERY_BIAS = re.compile(r"model\.register_injection\.gate\.proj\.\d+\.bias")  # every layer's b_l ("query")
-
-
-def checkpoint_gates(record: dict) -> dict[int, float]:
-    """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals); for the query
-    gate the mean over layers of sigmoid(b_l), the value the log shows (a token with w_l . x_i = 0)."""
-    from safetensors import safe_open
-
-    folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
-    gates = {}
-    for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
-        with safe_open(str(weights), "pt") as f:
-            names = [n for n in f.keys() if n == GATE_LOGIT or QUERY_BIAS.fullmatch(n)]  # noqa: SIM118 (safe_open: keys() only)
-            logits = [f.get_tensor(n).float().reshape(-1)[0].item() for n in names]
-        if logits:
-            gates[int(weights.parents[1].name)] = float(np.mean([1 / (1 + np.exp(-g)) for g in logits]))
-    return gates
 
 
 # ------------------------------------------------------------------------------------------ table
@@ -516,7 +497,7 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
         ]
         for run in runs:
             if run["k"]:
-                shown = ", ".join(f"step {step}: {g:.5f}" for step, g in checkpoint_gates(run["train"]).items())
+                shown = ", ".join(f"step {step}: {g:.5f}" for step, g in recorded_gates(run["train"]).items())
                 lines.append(f"- {run_arm(run).label}, seed {run['seed']}: {shown}")
         if any(run_arm(run).gate == "query" for run in runs):
             lines.append(
