@@ -185,6 +185,50 @@ def test_finished_results_outlive_their_checkpoints(minimal_run):
             folder.rename(folder.with_name("checkpoints"))
 
 
+def test_records_carry_a_run_to_a_new_checkout_without_checkpoints(minimal_run, tmp_path, monkeypatch):
+    """`retovla records`, then the run's train/, eval/ and data/ gone (a new checkout) and the records copied
+    back: the main job regenerates the same data (checked), trains and evaluates nothing and gives the same
+    comparisons and loss curves; data that differ from the records' are named."""
+    import shutil
+
+    from retovla import evaluation, experiment
+    from retovla.cli import main
+
+    settings, out, report = minimal_run
+    run_experiment(settings, out)
+    summary = json.loads((report.parent / "summary.json").read_text())
+    done = out / "train" / "seed0" / "k2" / "done.json"
+    curves = training_curves(json.loads(done.read_text()))
+    records = tmp_path / "records"
+    main(["records", str(out), str(records)])
+    assert not list(records.rglob("*.safetensors")) and len(list(records.glob("eval/seed0/*.json"))) >= 2
+    (listing,) = records.glob("data/*.sha256")
+    hidden = tmp_path / "hidden"
+    hidden.mkdir()
+    for name in ("train", "eval", "data"):
+        (out / name).rename(hidden / name)
+    monkeypatch.setattr(experiment, "run_lerobot_train", lambda *a, **k: pytest.fail("trained again"))
+    monkeypatch.setattr(evaluation, "evaluate_checkpoint", lambda *a, **k: pytest.fail("evaluated again"))
+    try:
+        shutil.copytree(records, out, dirs_exist_ok=True)
+        run_experiment(settings, out)
+        again = json.loads((report.parent / "summary.json").read_text())
+        assert again["comparisons"] == summary["comparisons"]
+        assert again["comparisons_best_on_validation"] == summary["comparisons_best_on_validation"]
+        assert training_curves(json.loads(done.read_text())) == curves  # from the kept log lines
+        data = out / "data" / listing.name.removesuffix(".sha256")
+        lines = listing.read_text().splitlines()
+        (out / "data" / listing.name).write_text("\n".join(["0" * 64 + lines[0][64:], *lines[1:]]) + "\n")
+        shutil.rmtree(data)
+        for _ in range(2):  # regenerated, then reused: refused both times
+            with pytest.raises(ValueError, match=f"differ from those .*: {lines[0][66:]}. .* pass --fresh"):
+                run_experiment(settings, out)
+    finally:
+        for name in ("train", "eval", "data"):
+            shutil.rmtree(out / name, ignore_errors=True)
+            (hidden / name).rename(out / name)
+
+
 def test_register_count_ablation_table(tmp_path):
     """Several K: one comparison per K against K=0, and the appendix's ablation table and plot."""
     settings = preset("minimal", registers=(0, 2, 4), eval_episodes=1, val_episodes=0)

@@ -54,7 +54,13 @@ def record_checkpoints(record: dict) -> dict:
     so its finished evaluations and its report outlive the checkpoints (deleted to save disk, or a run's
     records carried to another machine); a record without them gets them while the checkpoints exist."""
     if "saved" not in record:
-        saved = saved_checkpoints(Path(record["checkpoint"]).parents[2])
+        lerobot_dir = Path(record["checkpoint"]).parents[2]
+        if not (lerobot_dir / "checkpoints").is_dir():
+            raise FileNotFoundError(
+                f"The training record of {lerobot_dir} predates recorded checkpoints and its checkpoints are gone; "
+                "pass --fresh to train it again."
+            )
+        saved = saved_checkpoints(lerobot_dir)
         gates = checkpoint_gates(record)
         record = record | {"saved": {str(s): str(m) for s, m in saved.items()}}
         record |= {"gates": {str(s): g for s, g in gates.items()}}

@@ -463,6 +463,27 @@ def _add_analyze(sub) -> None:
     p.set_defaults(func=_analyze)
 
 
+def _records(args: argparse.Namespace) -> None:
+    from .records import save_records
+
+    written = save_records(args.run, args.to)
+    print(f"{len(written)} files of {args.run}'s records -> {args.to}")
+
+
+def _add_records(sub) -> None:
+    from . import records
+
+    p = sub.add_parser(
+        "records",
+        help="copy a main-job run's records (every evaluation, training records, log lines) without checkpoints",
+        description=records.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run", help="the run's folder (retovla run's --out)")
+    p.add_argument("to", help="where the records go (created; files of the same names are replaced)")
+    p.set_defaults(func=_records)
+
+
 def _add_check_data(sub) -> None:
     p = sub.add_parser(
         "check-data",
@@ -493,6 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_recipe(sub)
     _add_analyze(sub)
     _add_check_data(sub)
+    _add_records(sub)
 
     from .serving_cli import add_serving_parsers  # serve, robot-client
 

@@ -32,6 +32,7 @@ from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
 from .checkpoints import record_checkpoints
+from .records import check_data, data_listing_path
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
 from .training import TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
@@ -184,10 +185,12 @@ def preset(name: str, **overrides) -> ExperimentSettings:
 # ------------------------------------------------------------------------------------------- phases
 def build_data(s: ExperimentSettings, suite: Suite, out: Path, fresh: bool = False) -> Path:
     root = out / "data" / suite.data_key(s.data())
-    if (root / GENERATION_FILE).is_file() and not fresh:
-        return root
-    shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
-    suite.build_data(root, s.data())
+    if fresh:  # the run is redone: a records listing kept beside the data no longer describes it
+        data_listing_path(root).unlink(missing_ok=True)
+    if fresh or not (root / GENERATION_FILE).is_file():
+        shutil.rmtree(root, ignore_errors=True)  # an unfinished generation is redone
+        suite.build_data(root, s.data())
+    check_data(root)  # the data of a run's records (retovla records): the same as its finished trainings saw
     return root
 
 
