@@ -7,6 +7,12 @@ Each argument is `suite:task:seeds`. Every episode runs through the generator's 
 state) at 64 px with fast rendering; one JSON line per episode gives `success` (LeRobot's `is_success`,
 i.e. LIBERO's `check_success()`), `predicate_at_end` (`check_success()` asked again after the episode),
 the steps, or `refused` with the expert's reason.
+
+    .venv/bin/python benchmarks/libero_expert_rates.py --table rates/*.jsonl > rates.md
+
+prints the per-task table of such lines (several files, one task per file or mixed): successes / attempts
+by LIBERO's predicate with the 95% Wilson interval, the seeds that failed, the mean steps of the successes,
+and whether the rate reaches the issue's 90%; a seed run twice counts once (its last line).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -40,7 +47,51 @@ def episodes(spec: str):
         env.close()
 
 
+def read_rows(paths: list[str]) -> list[dict]:
+    """The episode lines of the files (LIBERO prints other lines to stdout, and a killed run leaves half a line)."""
+    rows = []
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and "seed" in row:
+                rows.append(row)
+    return rows
+
+
+def rate_table(rows: list[dict]) -> str:
+    """Markdown: one line per (suite, task) of episode lines, in suite then task order."""
+    from retovla.stats import wilson_interval
+
+    by_task: dict[tuple[str, int], dict[int, dict]] = {}
+    for row in rows:
+        by_task.setdefault((row["suite"], row["task"]), {})[row["seed"]] = row  # a rerun seed: its last line
+    lines = [
+        "| Suite / task | Instruction | Successes / attempts | 95% CI | >= 90% | Failed seeds | Mean steps (won) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (suite, task), seeds in sorted(by_task.items()):
+        name, language = f"{suite.removeprefix('libero_')}/{task}", next(iter(seeds.values()))["language"]
+        refused = [r["refused"] for r in seeds.values() if "refused" in r]
+        if refused:
+            lines.append(f"| {name} | {language} | refused | | no | | {refused[0]} |")
+            continue
+        wins = [r["steps"] for r in seeds.values() if r["success"]]
+        low, high = wilson_interval(len(wins), len(seeds))
+        failed = ",".join(str(s) for s, r in sorted(seeds.items()) if not r["success"]) or "none"
+        steps = f"{sum(wins) / len(wins):.0f}" if wins else ""
+        enough = "yes" if len(wins) >= 0.9 * len(seeds) else "no"
+        ci = f"[{100 * low:.0f}%, {100 * high:.0f}%]"
+        lines.append(f"| {name} | {language} | {len(wins)}/{len(seeds)} | {ci} | {enough} | {failed} | {steps} |")
+    return "\n".join(lines) + "\n"
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--table"]:
+        print(rate_table(read_rows(sys.argv[2:])), end="")
+        sys.exit(0)
     for spec in sys.argv[1:]:
         for row in episodes(spec):
             print(json.dumps(row), flush=True)

@@ -106,3 +106,29 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
     finally:
         env.close()
+
+
+def test_the_rate_table_counts_each_seed_once_and_names_failures_and_refusals(tmp_path):
+    """benchmarks/libero_expert_rates.py --table on known lines: LIBERO's own stdout lines and a half line
+    skipped, a rerun seed counted once (its last line), the Wilson interval, the 90% mark, a refusal."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "libero_expert_rates.py"
+    spec = importlib.util.spec_from_file_location("libero_expert_rates", path)
+    rates = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rates)
+
+    def row(task, seed, success, steps=100):
+        return {"suite": "libero_goal", "task": task, "seed": seed, "success": success, "steps": steps, "language": "x"}
+
+    lines = ["[info] using task orders [0, 1]", *(json.dumps(row(0, s, s != 3)) for s in range(10))]
+    lines += [json.dumps(row(0, 3, True, 300)), '{"suite": "libero_goal", "ta']  # seed 3 again; a killed run
+    refused = {"suite": "libero_10", "task": 9, "seed": 0, "refused": "under its fixture's roof", "language": "y"}
+    (tmp_path / "a.jsonl").write_text("\n".join(lines) + "\n")
+    (tmp_path / "b.jsonl").write_text(json.dumps(refused) + "\n" + json.dumps(row(1, 0, False)) + "\n")
+    table = rates.rate_table(rates.read_rows([str(tmp_path / "a.jsonl"), str(tmp_path / "b.jsonl")])).splitlines()
+    assert table[2] == "| 10/9 | y | refused | | no | | under its fixture's roof |"
+    assert table[3] == "| goal/0 | x | 10/10 | [72%, 100%] | yes | none | 120 |"  # seed 3's rerun: 300 steps
+    assert table[4] == "| goal/1 | x | 0/1 | [0%, 79%] | no | 0 |  |"

@@ -174,7 +174,7 @@ def test_cli_evaluates_a_checkpoint_in_a_fresh_process_with_video(checkpoint, tm
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"| {TASK} | 0/1" in done.stdout or f"| {TASK} | 1/1" in done.stdout
     results = json.loads(out.read_text())
-    assert results["checkpoint"] == str(ckpt) and len(results["episodes"]) == 1
+    assert results["checkpoint"] == str(ckpt) and len(results["episodes"]) == 1 and results["split"] == "test"
     assert list((tmp_path / "eval" / "videos" / TASK).rglob("*.mp4"))
 
 
@@ -196,7 +196,7 @@ def test_workers_and_shards_give_the_serial_episodes(checkpoint, tmp_path):
     merged = json.loads((tmp_path / "merged.json").read_text())
 
     def same(r):  # as JSON stores it
-        return json.loads(json.dumps([r["episodes"], r["protocol"], r["tasks"], r["checkpoint"]]))
+        return json.loads(json.dumps([r["episodes"], r["protocol"], r["tasks"], r["checkpoint"], r["split"]]))
 
     assert parallel["workers"] == 2 and same(parallel) == same(serial) == same(merged) == same(merge_shards(shards))
     assert [len(s["episodes"]) for s in shards] == [2, 2] and len(serial["episodes"]) == 4
@@ -207,6 +207,8 @@ def test_workers_and_shards_give_the_serial_episodes(checkpoint, tmp_path):
         merge_shards(shards[:1])
     with pytest.raises(ValueError, match="different evaluations"):
         merge_shards([shards[0], {**shards[1], "checkpoint": "other"}])
+    with pytest.raises(ValueError, match=r"different evaluations \(they differ in \['split'\]"):
+        merge_shards([shards[0], {**shards[1], "split": "validation"}])
 
 
 def test_gripper_object_distance_is_the_envs_own():

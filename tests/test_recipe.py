@@ -29,8 +29,10 @@ def _learning_rate(decay_steps: int, steps: int):
 
 
 def _commands(script: str) -> list[list[str]]:
-    """The script's commands in order as argument lists (loop lines dropped, `$K` and `$SUITE` kept)."""
-    lines = script.replace(" \\\n", " ").splitlines()
+    """The script's commands in order as argument lists (loop lines dropped, `$K`, `$SUITE`, `$STEP` kept; the
+    command of `BEST=$(...)` taken out of it)."""
+    lines = [line.strip() for line in script.replace(" \\\n", " ").splitlines()]
+    lines = [line.removeprefix("BEST=$(").removesuffix(")") for line in lines]
     return [shlex.split(line) for line in lines if not line.startswith(("for ", "done"))]
 
 
@@ -82,14 +84,18 @@ def test_the_sim_recipe_makes_its_data_first_trains_on_it_and_evaluates_the_suit
         ["retovla", "generate"],
         ["lerobot-train", "--policy.type=retovla"],
         ["retovla", "evaluate"],
+        ["retovla", "evaluate"],  # each saved checkpoint on validation
+        ["retovla", "best-checkpoint"],
+        ["retovla", "evaluate"],  # the best on test
+        ["retovla", "tables"],
         ["retovla", "tables"],
     ]
     generate = build_parser().parse_args(commands[0][1:])
     assert (generate.suite, generate.episodes, generate.image_size, generate.action_noise) == ("sim", 50, 256, 0.1)
-    train, evaluate, tables = commands[1], build_parser().parse_args(commands[2][1:]), commands[3]
+    train, evaluate, tables = commands[1], build_parser().parse_args(commands[2][1:]), commands[6]
     assert f"--dataset.root={generate.out}" in train and "--dataset.repo_id=local/retovla_sim" in train
     assert "--dataset.video_backend=torchcodec" not in train  # the sim dataset holds images, not videos
-    assert script.count("for K in 0 2; do") == 2 and "--policy.num_register_tokens=$K" in train
+    assert script.count("for K in 0 2; do") == 3 and "--policy.num_register_tokens=$K" in train
     assert (evaluate.suite, evaluate.episodes, evaluate.n_action_steps) == ("sim", 50, 5)
     assert "--policy.n_action_steps=5" in train and evaluate.option is None  # no LIBERO rendering option
     assert evaluate.checkpoint == f"{recipe.output_dir('$K')}/checkpoints/last/pretrained_model"
@@ -98,14 +104,100 @@ def test_the_sim_recipe_makes_its_data_first_trains_on_it_and_evaluates_the_suit
         "retovla tables --baseline eval/sim_vlm/k0/*.json --candidate eval/sim_vlm/k2/*.json "
         "--out eval/sim_vlm/tables.md"
     )
-    assert script.endswith("--out eval/sim_vlm/tables.md\n")
+    validation, best = (build_parser().parse_args(commands[i][1:]) for i in (3, 5))
+    assert validation.checkpoint == f"{recipe.output_dir('$K')}/checkpoints/$STEP/pretrained_model"
+    assert (validation.split, validation.episodes, validation.n_action_steps) == ("validation", 10, 5)
+    assert validation.out == "eval/sim_vlm/k$K/validation/$STEP/sim.json"
+    assert commands[4] == ["retovla", "best-checkpoint", "eval/sim_vlm/k$K/validation/*/*.json"]
+    assert (best.checkpoint, best.split, best.episodes, best.out) == (
+        "$BEST",
+        "test",
+        50,
+        "eval/sim_vlm/k$K/best/sim.json",
+    )
+    assert commands[7] == shlex.split(
+        "retovla tables --baseline eval/sim_vlm/k0/best/*.json --candidate eval/sim_vlm/k2/best/*.json "
+        "--out eval/sim_vlm/best/tables.md"
+    )
+    last_only = _commands(GpuRecipe(SIM, val_episodes=0).script())
+    assert [c[:2] for c in last_only] == [c[:2] for c in commands[:3]] + [["retovla", "tables"]]
+    with pytest.raises(ValueError, match="val_episodes must be 0"):
+        GpuRecipe(SIM, val_episodes=-1)
+
+
+def _result(checkpoint: str, successes: list[bool], split: str = "validation", task: str = "t") -> dict:
+    episodes = [{"task": task, "start": i, "success": ok} for i, ok in enumerate(successes)]
+    return {"checkpoint": checkpoint, "split": split, "episodes": episodes}
+
+
+def test_the_best_checkpoint_pools_a_trainings_validation_files_and_refuses_test_ones(tmp_path, capsys):
+    from retovla.checkpoints import best_checkpoint
+    from retovla.evaluation import save_results
+
+    def model(step: str, run: str = "k2") -> str:
+        return f"outputs/{run}/checkpoints/{step}/pretrained_model"
+
+    # two suites per checkpoint: step 20000 is best pooled (5 of 8) though 30000 wins the first suite
+    files = {
+        "010000": ([True, False, False, False], [False, False, True, False]),
+        "020000": ([True, True, False, False], [True, True, True, False]),
+        "030000": ([True, True, True, False], [False, False, False, False]),
+    }
+    paths = []
+    for step, per_suite in files.items():
+        for i, successes in enumerate(per_suite):
+            result = _result(model(step), successes, task=f"suite{i}")
+            paths.append(save_results(result, tmp_path / step / f"suite{i}.json"))
+    main(["best-checkpoint", *map(str, paths)])
+    assert capsys.readouterr().out.strip() == model("020000")
+    tie = [_result(model("010000"), [True, False]), _result(model("040000"), [False, True])]
+    assert best_checkpoint(tie) == model("040000")  # ties: the later step
+    with pytest.raises(ValueError, match=r"on the test split: .* never on test starts"):
+        best_checkpoint([*tie, _result(model("050000"), [True, True], split="test")])
+    with pytest.raises(ValueError, match="never on test starts"):
+        best_checkpoint([{k: v for k, v in tie[0].items() if k != "split"}])  # a file that predates the split
+    with pytest.raises(ValueError, match="checkpoints of 2 trainings"):
+        best_checkpoint([tie[0], _result(model("020000", run="k0"), [True])])
+    with pytest.raises(ValueError, match="not a checkpoint lerobot-train saved by step"):
+        best_checkpoint([_result(model("last"), [True])])
+
+
+def test_the_printed_script_runs_validation_on_the_saved_steps_and_tests_the_best(tmp_path):
+    """The script itself under bash, with `lerobot-train` and `retovla` as shell functions that log their
+    arguments (best-checkpoint answers the 20k folder): every numbered checkpoint of each arm on validation
+    (not `last`), then the best on test."""
+    import subprocess
+
+    recipe = GpuRecipe(SIM)
+    for k in (0, 2):
+        for step in ("010000", "020000", "last"):
+            (tmp_path / recipe.output_dir(k) / "checkpoints" / step).mkdir(parents=True)
+    fakes = (
+        'lerobot-train() { echo "train $*" >> log; }\n'
+        'retovla() { echo "$*" >> log; if [ "$1" = best-checkpoint ]; then echo "${2%%/validation/*}/20k"; fi; }\n'
+    )
+    script = fakes + recipe.script().replace("retovla generate", "true", 1)
+    done = subprocess.run(["bash", "-euc", script], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    log = (tmp_path / "log").read_text().splitlines()
+    for k in (0, 2):
+        evaluated = [line.split()[1] for line in log if line.startswith("evaluate") and f"/k{k}/" in line]
+        assert evaluated == [
+            f"outputs/sim_vlm_k{k}/checkpoints/last/pretrained_model",
+            f"outputs/sim_vlm_k{k}/checkpoints/010000/pretrained_model",
+            f"outputs/sim_vlm_k{k}/checkpoints/020000/pretrained_model",
+            f"eval/sim_vlm/k{k}/20k",
+        ]
+    assert sum(line.startswith("tables") for line in log) == 2
 
 
 def test_the_libero_recipe_evaluates_its_four_suites_on_their_init_states():
     from retovla.suites.libero.env import SUITES
 
     script = GpuRecipe(LIBERO).script()
-    assert f"for K in 0 2; do for SUITE in {' '.join(SUITES)}; do" in script
+    assert f"for K in 0 2; do\n  for SUITE in {' '.join(SUITES)}; do" in script
+    steps = "$(ls outputs/libero_vlm_k$K/checkpoints | grep -Ex '[0-9]+')"
+    assert f"  for STEP in {steps}; do\n    for SUITE in " in script
     evaluate = build_parser().parse_args(_commands(script)[1][1:])
     assert (evaluate.suite, evaluate.episodes, evaluate.option) == ("libero:$SUITE", 50, ["fast_render=false"])
     assert LIBERO.specs == tuple(f"libero:{s}" for s in SUITES) and SIM.specs == ("sim",)

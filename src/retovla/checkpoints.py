@@ -86,6 +86,37 @@ def best_step(validation: dict[int, dict]) -> int:
     return max(validation, key=lambda step: (success_rate(validation[step]), step))
 
 
+def checkpoint_step(results: dict) -> int:
+    """The training step of the checkpoint an evaluation file ran (`.../checkpoints/<step>/pretrained_model`)."""
+    step = Path(results.get("checkpoint", "")).parent.name
+    if not step.isdigit():
+        raise ValueError(
+            f"{results.get('checkpoint')!r} is not a checkpoint lerobot-train saved by step "
+            "(.../checkpoints/<step>/pretrained_model): evaluate those, not checkpoints/last."
+        )
+    return int(step)
+
+
+def best_checkpoint(validation: list[dict]) -> str:
+    """The checkpoint folder that did best on validation over all the given evaluation files (several per
+    checkpoint: one per suite, their episodes pooled), by `best_step`; one training's checkpoints only."""
+    folders = {str(Path(r["checkpoint"]).parents[1]) for r in validation if "checkpoint" in r}
+    if len(folders) > 1:
+        raise ValueError(f"the files evaluate checkpoints of {len(folders)} trainings ({sorted(folders)}); give one's.")
+    by_step: dict[int, dict] = {}
+    for results in validation:
+        if results.get("split") != "validation":
+            raise ValueError(
+                f"an evaluation of {results.get('checkpoint')} on the {results.get('split', 'unrecorded')} split: a "
+                "checkpoint is chosen on `retovla evaluate --split validation` files only, never on test starts."
+            )
+        step = checkpoint_step(results)
+        by_step.setdefault(step, {"checkpoint": results["checkpoint"], "episodes": []})["episodes"] += results[
+            "episodes"
+        ]
+    return by_step[best_step(by_step)]["checkpoint"]
+
+
 def plot_validation(runs: list[dict], path: Path) -> bool:
     """Validation success against training step, one line per (arm, training seed); False if nothing to plot."""
     curves = [(run_arm(r), r["seed"], r["validation"]) for r in runs if r.get("validation")]

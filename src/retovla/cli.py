@@ -95,11 +95,26 @@ def _tables(args: argparse.Namespace) -> None:
     print(text)
 
 
+def _best_checkpoint(args: argparse.Namespace) -> None:
+    from .checkpoints import best_checkpoint
+    from .evaluation import load_results
+
+    print(best_checkpoint([load_results(p) for p in args.validation]))
+
+
 def _recipe(args: argparse.Namespace) -> None:
     from .recipe import GpuRecipe, gpu_target
 
     target = gpu_target(args.suite)
-    recipe = GpuRecipe(target, args.start, args.steps, args.batch_size, args.decay_steps, args.n_action_steps)
+    recipe = GpuRecipe(
+        target,
+        args.start,
+        args.steps,
+        args.batch_size,
+        args.decay_steps,
+        args.n_action_steps,
+        val_episodes=args.val_episodes,
+    )
     print(recipe.script(), end="")
 
 
@@ -398,6 +413,19 @@ def _add_tables(sub) -> None:
     p.set_defaults(func=_tables)
 
 
+def _add_best_checkpoint(sub) -> None:
+    p = sub.add_parser(
+        "best-checkpoint",
+        help="print the checkpoint folder of one training that did best on the validation split",
+        description="Reads `retovla evaluate --split validation` files of one training's saved checkpoints "
+        "(.../checkpoints/<step>/pretrained_model; several files per checkpoint, e.g. one per suite, are pooled) and "
+        "prints the folder whose checkpoint solved the most validation episodes (ties: the later step), for "
+        "evaluating it on the test starts. Test-split files are refused.",
+    )
+    p.add_argument("validation", nargs="+", help="validation evaluation JSON files of one training's checkpoints")
+    p.set_defaults(func=_best_checkpoint)
+
+
 def _add_recipe(sub) -> None:
     from .recipe import STARTS, GpuRecipe
 
@@ -428,6 +456,13 @@ def _add_recipe(sub) -> None:
     p.add_argument("--decay-steps", type=int, default=None, help="LR decay steps (default: the run's length)")
     p.add_argument(
         "--n-action-steps", type=int, default=d.n_action_steps, help=f"execution horizon (default {d.n_action_steps})"
+    )
+    p.add_argument(
+        "--val-episodes",
+        type=int,
+        default=d.val_episodes,
+        help=f"validation episodes per task for each saved checkpoint, to pick each arm's best (default "
+        f"{d.val_episodes}; 0: the last checkpoints only)",
     )
     p.set_defaults(func=_recipe)
 
@@ -512,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_merge(sub)
     _add_tables(sub)
     _add_recipe(sub)
+    _add_best_checkpoint(sub)
     _add_analyze(sub)
     _add_check_data(sub)
     _add_records(sub)

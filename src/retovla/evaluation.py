@@ -150,6 +150,7 @@ def evaluate_checkpoint(
 
         results = evaluate_in_workers(suite, source, run, batches, workers)
     results |= {"checkpoint": source.checkpoint, "register_noise": source.register_noise, "workers": workers}
+    results["split"] = run.split  # test, or validation (choosing a checkpoint: `checkpoints.best_checkpoint`)
     if shard is not None:
         results["shard"] = {"index": shard[0], "count": shard[1], "batches": [asdict(b) for b in batches]}
     return results
@@ -163,14 +164,14 @@ def merge_shards(shards: list[dict]) -> dict:
     indices = sorted(s["shard"]["index"] for s in shards)
     if indices != list(range(count)):
         raise ValueError(f"shards {indices} given; an evaluation in {count} shards needs 0..{count - 1} once each.")
-    same = ("suite", "tasks", "protocol", "checkpoint", "register_noise")
+    same = ("suite", "tasks", "protocol", "checkpoint", "register_noise", "split")
     for s in shards[1:]:
         differ = [k for k in same if s.get(k) != shards[0].get(k)]
         if differ or s["shard"]["count"] != count:
             raise ValueError(f"the shards are of different evaluations (they differ in {differ or ['shard count']}).")
     order = {task: i for i, task in enumerate(shards[0]["tasks"])}
     episodes = sorted((e for s in shards for e in s["episodes"]), key=lambda e: (order[e["task"]], e["start"]))
-    merged = {k: shards[0][k] for k in same} | {"episodes": episodes, "seconds": sum(s["seconds"] for s in shards)}
+    merged = {k: shards[0].get(k) for k in same} | {"episodes": episodes, "seconds": sum(s["seconds"] for s in shards)}
     return merged | {"workers": max(s.get("workers", 1) for s in shards), "shards": count}
 
 

@@ -21,6 +21,8 @@ in its Action Expert; the baseline used none." Everything else here is our choic
   and tables record it.
 - checkpoints every 10k steps: the paper reports each LIBERO policy at its best checkpoint, 40k-50k for
   SmolVLA and 60k-70k for RetoVLA (Appendix, "Detailed LIBERO Benchmark Results"), without saying how chosen.
+  Here, as in the main job (`checkpoints.py`): each saved checkpoint on `val_episodes` validation starts per
+  task, each arm's best there (`retovla best-checkpoint`) on the test starts, tables for last and best.
 
 Each suite's own choices (data, episodes) are in its docs' "GPU recipe" section (`GpuTarget.docs`).
 """
@@ -84,10 +86,13 @@ class GpuRecipe:
     decay_steps: int | None = None  # None: the run's length
     n_action_steps: int = 10
     save_freq: int = 10_000
+    val_episodes: int = 10  # per task, on the validation starts, for each saved checkpoint (0: the last only)
 
     def __post_init__(self) -> None:
         if self.start not in STARTS:
             raise ValueError(f"start must be one of {', '.join(STARTS)}; got {self.start!r}.")
+        if self.val_episodes < 0:
+            raise ValueError(f"val_episodes must be 0 (the last checkpoints only) or more; got {self.val_episodes}.")
         if not 0 < self.scheduler_decay_steps <= self.steps:
             raise ValueError(f"decay steps must be in 1..{self.steps} (the run's length); got {self.decay_steps}.")
 
@@ -130,38 +135,73 @@ class GpuRecipe:
             f"--output_dir={self.output_dir(k)}",
         ]
 
-    def eval_args(self, k: int | str, selection: str | None = None) -> list[str]:
-        """`retovla evaluate` of one arm's last checkpoint on one selection (None: the whole suite), at the
-        recipe's horizon."""
-        suite = self.target.suite
+    def eval_dir(self, k: int | str) -> str:
+        return f"eval/{self.name}/k{k}"
+
+    def _evaluate(self, model: str, selection: str | None, folder: str, split: str = "test") -> list[str]:
+        """`retovla evaluate` of the checkpoint folder `model` on one selection (None: the whole suite) at the
+        recipe's horizon, into `folder`/<selection>.json."""
+        suite, validation = self.target.suite, split == "validation"
         return [
             "retovla",
             "evaluate",
-            f"{self.output_dir(k)}/checkpoints/last/pretrained_model",
+            model,
             "--device=cuda",
             *self.target.evaluate_options,
             f"--suite={suite}:{selection}" if selection else f"--suite={suite}",
-            f"--episodes={self.target.episodes}",
+            *(["--split=validation"] if validation else []),
+            f"--episodes={self.val_episodes if validation else self.target.episodes}",
             f"--n-action-steps={self.n_action_steps}",
-            f"--out=eval/{self.name}/k{k}/{selection or suite}.json",
+            f"--out={folder}/{selection or suite}.json",
         ]
 
+    def eval_args(self, k: int | str, selection: str | None = None) -> list[str]:
+        """One arm's last checkpoint on the test starts."""
+        return self._evaluate(f"{self.output_dir(k)}/checkpoints/last/pretrained_model", selection, self.eval_dir(k))
+
+    def validation_args(self, k: int | str, selection: str | None = None) -> list[str]:
+        """One arm's checkpoint of step `$STEP` on the validation starts (never a test or training start)."""
+        model = f"{self.output_dir(k)}/checkpoints/$STEP/pretrained_model"
+        return self._evaluate(model, selection, f"{self.eval_dir(k)}/validation/$STEP", "validation")
+
+    def best_args(self, k: int | str, selection: str | None = None) -> list[str]:
+        """One arm's best checkpoint on validation (`$BEST`, from `retovla best-checkpoint`) on the test starts."""
+        return self._evaluate("$BEST", selection, f"{self.eval_dir(k)}/best")
+
     def script(self) -> str:
-        """The whole comparison as a shell script: prepare the data, train both arms, evaluate both, the tables."""
-        ks, folder, selections = " ".join(map(str, REGISTERS)), f"eval/{self.name}", self.target.selections
+        """The whole comparison as a shell script: prepare the data, train both arms, evaluate each one's last
+        checkpoint on the test starts; with `val_episodes`, every saved checkpoint on the validation starts and
+        each arm's best there on the test starts; the tables of both."""
+        ks = " ".join(map(str, REGISTERS))
         lines = [*self.target.prepare, f"for K in {ks}; do", _shell(self.train_args("$K"), 1), "done"]
-        if selections:
-            lines += [f"for K in {ks}; do for SUITE in {' '.join(selections)}; do"]
-            lines += [_shell(self.eval_args("$K", "$SUITE"), 3), "done; done"]
-        else:
-            lines += [f"for K in {ks}; do", _shell(self.eval_args("$K"), 3), "done"]
-        lines.append(
-            f"retovla tables --baseline {folder}/k{REGISTERS[0]}/*.json --candidate {folder}/k{REGISTERS[1]}/*.json "
-            f"--out {folder}/tables.md"
-        )
+        lines += [f"for K in {ks}; do", *self._per_selection(self.eval_args, 1), "done"]
+        tables = [("", "")]
+        if self.val_episodes:
+            steps = f"$(ls {self.output_dir('$K')}/checkpoints | grep -Ex '[0-9]+')"
+            lines += [f"for K in {ks}; do", f"  for STEP in {steps}; do"]
+            lines += [*self._per_selection(self.validation_args, 2), "  done"]
+            lines.append(f"  BEST=$(retovla best-checkpoint {self.eval_dir('$K')}/validation/*/*.json)")
+            lines += [*self._per_selection(self.best_args, 1), "done"]
+            tables.append(("/best", "/best"))
+        for sub, out in tables:
+            baseline, candidate = (f"{self.eval_dir(k)}{sub}/*.json" for k in REGISTERS)
+            folder = f"eval/{self.name}{out}"
+            lines.append(f"retovla tables --baseline {baseline} --candidate {candidate} --out {folder}/tables.md")
         return "\n".join(lines) + "\n"
 
+    def _per_selection(self, args, depth: int) -> list[str]:
+        """`args(k, selection)` once per selection of the suite (a loop over `$SUITE`), else once for the suite."""
+        if not self.target.selections:
+            return [_shell(args("$K"), 3, depth)]
+        pad = "  " * depth
+        return [
+            f"{pad}for SUITE in {' '.join(self.target.selections)}; do",
+            _shell(args("$K", "$SUITE"), 3, depth + 1),
+            f"{pad}done",
+        ]
 
-def _shell(args: list[str], head: int) -> str:
-    """One indented command: its first `head` words on the first line, then one argument a line."""
-    return "  " + " \\\n    ".join([" ".join(args[:head]), *args[head:]])
+
+def _shell(args: list[str], head: int, depth: int = 1) -> str:
+    """One command indented `depth` levels: its first `head` words on the first line, then one argument a line."""
+    pad = "  " * depth
+    return pad + f" \\\n{pad}  ".join([" ".join(args[:head]), *args[head:]])
