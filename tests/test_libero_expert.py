@@ -95,6 +95,8 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_goal", 7, 0, ["KnobSkill"]),  # "turn on the stove": the knob primitive alone
         # a LIBERO-10 two-predicate goal end to end: the knob, then a pick-and-place onto the stove it lit
         ("libero_10", 2, 1, ["KnobSkill", "PickPlaceExpert"]),
+        # a tall object (the wine bottle: its body's origin 13 cm below the grasp) carried without a false regrasp
+        ("libero_goal", 2, 0, ["PickPlaceExpert"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):

@@ -217,6 +217,7 @@ class PickPlaceExpert(Skill):
             raise UnsupportedTaskError(f"{self.goal.obj} is a fixture, not a movable object")
         self.regrasps = 0
         self.spot = np.zeros(2)  # where in the target region the object goes, from the region's centre
+        self.held_offset = np.zeros(3)  # the object's position minus the grasp point, at the grasp
 
     def _geom_extent(self, name: str) -> tuple[float, float, float]:
         """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame.
@@ -320,6 +321,7 @@ class PickPlaceExpert(Skill):
         obj = self.position(self.goal.obj)
         _, _, obj_bottom = self._geom_extent(self.goal.obj)
         offset = obj - grasp  # where the object sits relative to the fingers, kept while carried
+        self.held_offset = offset
         target = self.position(self.goal.target)
         if self.goal.target in self.env.obj_body_id:
             _, target_top, _ = self._geom_extent(self.goal.target)
@@ -382,8 +384,10 @@ class PickPlaceExpert(Skill):
         return np.mean(free, axis=0) if free else np.zeros(2)
 
     def _holding(self, eef: np.ndarray) -> bool:
-        """The picked object is within reach of the fingers (it came up with them)."""
-        return float(np.linalg.norm(self.position(self.goal.obj) - eef)) < 0.12
+        """The picked object is still about where the grasp put it relative to the fingers (within 12 cm): it
+        came up with them. Relative to the grasp, not to the body's origin, which for a tall object (a wine
+        bottle's lies at its base, 13 cm below the grasp) is itself farther than that."""
+        return float(np.linalg.norm(self.position(self.goal.obj) - eef - self.held_offset)) < 0.12
 
     def _aim(self, wp: Waypoint, eef: np.ndarray) -> np.ndarray | None:
         """While carrying, the object (not the hand) is aimed at the target, as it may slip in the fingers.
