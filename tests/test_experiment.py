@@ -200,8 +200,17 @@ def test_records_carry_a_run_to_a_new_checkout_without_checkpoints(minimal_run, 
     done = out / "train" / "seed0" / "k2" / "done.json"
     curves = training_curves(json.loads(done.read_text()))
     records = tmp_path / "records"
-    main(["records", str(out), str(records)])
+    running = out / "train" / "seed9" / "k0"  # a training still running: no done.json, redone when continued
+    running.mkdir(parents=True)
+    (running / "command.json").write_text("{}")
+    (running / "train.log").write_text("INFO step:100 loss:1.0\n")
+    try:
+        main(["records", str(out), str(records)])
+    finally:
+        shutil.rmtree(running.parent)
     assert not list(records.rglob("*.safetensors")) and len(list(records.glob("eval/seed0/*.json"))) >= 2
+    assert not (records / "train" / "seed9").exists()
+    assert (records / "train" / "seed0" / "k2" / "command.json").is_file()
     (listing,) = records.glob("data/*.sha256")
     hidden = tmp_path / "hidden"
     hidden.mkdir()

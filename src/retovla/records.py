@@ -3,8 +3,8 @@
     retovla records runs/stats docs/results/stats_default/records
 
 copies, under the same relative paths, every evaluation result (`eval/**/*.json`: each episode's outcome,
-so a reader can redo the paired tests), each training's `done.json` and `command.json`, and of each
-lerobot-train log only the lines the report reads (loss and sigmoid(g) per logged step); for each dataset
+so a reader can redo the paired tests), each finished training's `done.json` and `command.json`, and of its
+lerobot-train logs only the lines the report reads (loss and sigmoid(g) per logged step); for each dataset
 it writes `data/<key>.sha256` (the sha256 of each file's content, `data_listing`) beside a copy of its generation
 report.
 
@@ -32,16 +32,15 @@ def save_records(out: str | Path, to: str | Path) -> list[Path]:
     out, to = Path(out).resolve(), Path(to)
     if not (out / "train").is_dir():
         raise FileNotFoundError(f"{out} holds no main-job run (no train/ folder); pass the run's --out folder.")
-    written = []
-    files = [*out.glob("eval/**/*.json"), *out.glob("train/seed*/*/command.json")]
-    for source in sorted(files):
-        written.append(_copy(source, to / source.relative_to(out)))
-    for done in sorted(out.glob("train/seed*/*/done.json")):  # with its checkpoints' steps and gates
-        record = record_checkpoints(json.loads(done.read_text()))
+    written = [_copy(source, to / source.relative_to(out)) for source in sorted(out.glob("eval/**/*.json"))]
+    for done in sorted(out.glob("train/seed*/*/done.json")):  # finished trainings only (one running is redone)
+        record = record_checkpoints(json.loads(done.read_text()))  # with its checkpoints' steps and gates
         written.append(_write(to / done.relative_to(out), json.dumps(record, indent=2)))
-    for log in sorted(out.glob("train/seed*/*/train*.log")):
-        lines = re.findall(LOG_LINE + ".*", log.read_text(errors="ignore"))
-        written.append(_write(to / log.relative_to(out), "".join(f"INFO{line}\n" for line in lines)))
+        if (done.parent / "command.json").is_file():
+            written.append(_copy(done.parent / "command.json", to / done.parent.relative_to(out) / "command.json"))
+        for log in sorted(done.parent.glob("train*.log")):
+            lines = re.findall(LOG_LINE + ".*", log.read_text(errors="ignore"))
+            written.append(_write(to / log.relative_to(out), "".join(f"INFO{line}\n" for line in lines)))
     for generation in sorted(out.glob(f"data/*/{GENERATION_FILE}")):
         key = generation.parent.name
         written.append(_copy(generation, to / "data" / f"{key}.{GENERATION_FILE}"))
