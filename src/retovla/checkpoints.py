@@ -110,10 +110,8 @@ def best_checkpoint(validation: list[dict]) -> str:
                 f"an evaluation of {results.get('checkpoint')} on the {results.get('split', 'unrecorded')} split: a "
                 "checkpoint is chosen on `retovla evaluate --split validation` files only, never on test starts."
             )
-        step = checkpoint_step(results)
-        by_step.setdefault(step, {"checkpoint": results["checkpoint"], "episodes": []})["episodes"] += results[
-            "episodes"
-        ]
+        pooled = by_step.setdefault(checkpoint_step(results), {"checkpoint": results["checkpoint"], "episodes": []})
+        pooled["episodes"] += results["episodes"]
     return by_step[best_step(by_step)]["checkpoint"]
 
 
