@@ -1,5 +1,5 @@
-"""The LIBERO expert's goal sequencing and primitives: parsing without a simulator; in the simulator a drawer, a knob
-and a LIBERO-10 two-predicate goal."""
+"""The LIBERO expert's goal sequencing and primitives: parsing without a simulator; in the simulator a drawer, a knob,
+a push and a LIBERO-10 two-predicate goal."""
 
 from __future__ import annotations
 
@@ -97,6 +97,8 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_10", 2, 1, ["KnobSkill", "PickPlaceExpert"]),
         # a tall object (the wine bottle: its body's origin 13 cm below the grasp) carried without a false regrasp
         ("libero_goal", 2, 0, ["PickPlaceExpert"]),
+        # "push the plate to the front of the stove": wider than the open hand, pushed along the table
+        ("libero_goal", 5, 0, ["PushSkill"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):

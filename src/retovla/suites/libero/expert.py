@@ -11,6 +11,8 @@ with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as t
 
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
   first opens it.
+- `PushSkill`: `On a region` for an object wider than the open hand (a plate): pushed along the table
+  by the closed fingers against its edge, aimed live at the region's centre.
 - `DrawerSkill`: `Open` / `Close` of a drawer (a slide joint): the hand, turned horizontal, grasps the
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
@@ -46,6 +48,7 @@ POSITION_GAIN = 20.0  # action units per metre of error (1 unit = 0.05 m of cont
 TILT_GAIN = 2.0  # action units per radian of tilt away from pointing straight down
 YAW_GAIN = 3.0  # action units per radian of yaw error (1 unit = 0.5 rad of controller rotation)
 DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
+PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped (the open fingers span 0.08 m)
 
 
 class UnsupportedTaskError(ValueError):
@@ -410,6 +413,76 @@ class PickPlaceExpert(Skill):
         return goal
 
 
+class PushSkill(PickPlaceExpert):
+    """Push `goal.obj` along the table onto a region of it: `On a region` for an object the open hand can not
+    span (a plate), which LIBERO's `On` also requires to stay in contact with the table.
+
+    The open fingers, side by side across the push, come down behind the object (on the side away from
+    the region), their tips about 1 cm above the table, and push its edge at two points: each step the
+    hand aims `lead` inside the edge, on the line from the object's live centre to the region's centre.
+    When the object slides sideways (a plate pushing the cream cheese before it) so far that the hand is
+    `off_line`, the hand lifts and comes down behind it again, on the new line. The hand is tipped `tip`
+    from pointing down, its fingertips trailing, so the wrist and the arm lean over the object, not behind
+    it (behind a plate that stands by the cabinet, the upright arm's wrist meets the cabinet's top). It
+    stops once the object's centre is within `arrive` of the region's centre, and rises.
+    """
+
+    finger_gap = 0.04  # half the open fingers' spacing (m)
+    lead = 0.02  # how far inside the object's edge the hand aims while pushing (m): the push's drive
+    arrive = 0.012  # the object's centre this close to the region's centre ends the push (m)
+    tip = np.radians(20.0)  # the hand's tilt from pointing down, the fingertips towards the pusher's back
+    off_line = np.radians(25.0)  # the hand this far off the line behind the object: it lifts and comes back behind
+    max_regrasps = 4  # such new starts at most
+
+    def _direction(self) -> np.ndarray:
+        """(2,) horizontal unit vector from the object's centre to the region's centre."""
+        towards = self.position(self.goal.target)[:2] - self.position(self.goal.obj)[:2]
+        return towards / max(float(np.linalg.norm(towards)), 1e-6)
+
+    def _arrived(self) -> bool:
+        offset = self.position(self.goal.obj)[:2] - self.position(self.goal.target)[:2]
+        return float(np.linalg.norm(offset)) < self.arrive
+
+    def _make_plan(self) -> list[Waypoint]:
+        if self._arrived():
+            return []
+        obj, d = self.position(self.goal.obj), self._direction()
+        _, top, bottom = self._geom_extent(self.goal.obj)
+        radius = max(self._spans(self.goal.obj)) / 2  # the open fingers meet the edge this far behind the centre:
+        self.edge = float(np.sqrt(max(radius**2 - self.finger_gap**2, 0.0))) + 0.01
+        start = np.array([*(obj[:2] - d * (self.edge + 0.02)), bottom + 0.023])  # the tips ~1 cm above the table
+        approach = np.cos(self.tip) * DOWN - np.sin(self.tip) * np.array([*d, 0.0])
+        across = float(np.arctan2(d[0], -d[1]))  # the open fingers side by side across the push
+
+        def wp(position, **kw) -> Waypoint:
+            position = np.asarray(position, dtype=float)
+            return Waypoint(position, GRIPPER_OPEN, finger_angle=across, approach=approach, level_fingers=True, **kw)
+
+        rise = [wp(start, tolerance=0.02, max_steps=20, offset=UP * 0.05)] if self.regrasps else []  # off the edge
+        return [
+            *rise,
+            wp([*start[:2], top + self.approach_height], tolerance=0.015, max_steps=80),
+            wp(start, tolerance=0.008, max_steps=50),
+            wp(start, tolerance=0.0, max_steps=160, speed=0.3, carry=True, until=self._arrived),
+            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.10),
+        ]
+
+    def _aim(self, wp: Waypoint, eef: np.ndarray) -> np.ndarray | None:
+        """While pushing (`carry`), `lead` inside the edge behind the object's live centre; when the object
+        has slid so far sideways that the hand is `off_line`, a new start behind it (None: re-planned)."""
+        goal = wp.position.copy()
+        if not wp.carry:
+            return goal
+        centre, d = self.position(self.goal.obj)[:2], self._direction()
+        behind = centre - eef[:2]
+        if behind @ d < np.cos(self.off_line) * np.linalg.norm(behind) and self.regrasps < self.max_regrasps:
+            self.regrasps += 1
+            self._restart(self._make_plan())
+            return None
+        goal[:2] = centre - d * (self.edge - self.lead)
+        return goal
+
+
 # --- articulated fixtures ------------------------------------------------------------------------------
 class Articulated(Skill):
     """A primitive that moves one joint of a fixture until LIBERO's own test of that joint holds.
@@ -508,7 +581,7 @@ class DrawerSkill(Articulated):
         # the closed fingers side by side along the handle, the hand pointing down but tipped 40 degrees
         # towards the cabinet: upright, its body would reach 2.5 cm past the fingertips into the drawer
         # above before this one is in; tipped, the fingertips lead. They start 3 cm in front of the handle.
-        tip = np.radians(40.0)
+        tip = np.radians(20.0)
         approach = np.cos(tip) * DOWN - np.sin(tip) * pull
         start = handle + pull * (depth + 0.03) + UP * 0.01
         travel = abs(self.qpos()) + 0.03
@@ -597,6 +670,17 @@ def _under_a_roof(env, region: str) -> bool:
     return body == root
 
 
+def _pushed(env, goal: Goal) -> bool:
+    """`On` a region of the table (a site whose parent is no object or fixture: not a stove's cook region)
+    for an object wider than `PUSH_SPAN` both ways (a plate): pushed there along the table, not carried."""
+    site = env.object_sites_dict.get(goal.target)
+    if goal.relation != "on" or site is None or goal.target in env.obj_body_id:
+        return False
+    if getattr(site, "parent_name", None) in env.obj_body_id:
+        return False
+    return min(PickPlaceExpert(env, goal)._spans(goal.obj)) > PUSH_SPAN
+
+
 def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -> list[Skill]:
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
     something in it), else UnsupportedTaskError naming why. `goals`: all of the task's, so that objects
@@ -611,6 +695,8 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
         elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
             why = "lies under its fixture's roof: putting something in from the side has no primitive"
             raise UnsupportedTaskError(f"{goal.target} {why}")
+        if _pushed(env, goal):
+            return [PushSkill(env, goal)]
         sharing = [g for g in goals if g.relation == "on" and g.target == goal.target] if goal.relation == "on" else []
         slot = sharing.index(goal) if len(sharing) > 1 else 0
         return [*before, PickPlaceExpert(env, goal, slot=slot, share=max(1, len(sharing)))]
