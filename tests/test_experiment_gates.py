@@ -177,7 +177,10 @@ def test_report_compares_every_arm_with_k0(gates_report):
         assert f"## Success rates: SmolVLA vs {label}\n" in text, label
         assert f"| Task | SmolVLA (SR) [95% CI] | {label} (SR) [95% CI] |" in text, label
         assert f"### Best on validation: SmolVLA vs {label}, test starts" in text, label
+        # every best checkpoint is the last here: its comparison is said to be the one above, not printed twice
+        assert text.count(f"| Task | SmolVLA (SR) [95% CI] | {label} (SR) [95% CI] |") == 1, label
         assert f"| {label} | 0 |" in text, label  # the validation table, per arm and seed
+    assert text.count("Both policies' best checkpoint is their last: the comparison is the one above.") == 3
     assert "Gate modes compared (`--gates`, docs/gates.md): scalar (the paper's), logit, query." in text
     for png in ("success_k2.png", "success_k2_logit.png", "success_k2_query.png", "ablation.png", "gate.png"):
         assert (folder / png).stat().st_size > 5000, png

@@ -478,6 +478,9 @@ def _checkpoint_section(
         cmp = compare(best_runs, tasks, base_k, arm.k, arm.gate)
         summary["comparisons_best_on_validation"][arm.key] = cmp
         lines += [f"### Best on validation: SmolVLA vs {arm.label}, test starts", ""]
+        if all(r["best"]["step"] == r["best"]["last_step"] for r in runs if run_arm(r) in (Arm(base_k), arm)):
+            lines += ["Both policies' best checkpoint is their last: the comparison is the one above.", ""]
+            continue
         lines += [*table_markdown(cmp, tasks, arm.label), "", *_verdict_lines(cmp, base_k, arm), ""]
     return lines
 
