@@ -99,6 +99,8 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_goal", 2, 0, ["PickPlaceExpert"]),
         # "push the plate to the front of the stove": wider than the open hand, pushed along the table
         ("libero_goal", 5, 0, ["PushSkill"]),
+        # "put the black bowl in the bottom drawer and close it": open, in, then the drawer pushed shut
+        ("libero_10", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert", "DrawerSkill"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):

@@ -415,7 +415,8 @@ class PickPlaceExpert(Skill):
 
 class PushSkill(PickPlaceExpert):
     """Push `goal.obj` along the table onto a region of it: `On a region` for an object the open hand can not
-    span (a plate), which LIBERO's `On` also requires to stay in contact with the table.
+    span (a plate). (LIBERO's `On` for a region of the table tests the position only, up to 10 cm above the
+    region: a plate carried there would count while still in the air, and the episode end there.)
 
     The open fingers, side by side across the push, come down behind the object (on the side away from
     the region), their tips about 1 cm above the table, and push its edge at two points: each step the
@@ -581,7 +582,7 @@ class DrawerSkill(Articulated):
         # the closed fingers side by side along the handle, the hand pointing down but tipped 40 degrees
         # towards the cabinet: upright, its body would reach 2.5 cm past the fingertips into the drawer
         # above before this one is in; tipped, the fingertips lead. They start 3 cm in front of the handle.
-        tip = np.radians(20.0)
+        tip = np.radians(40.0)
         approach = np.cos(tip) * DOWN - np.sin(tip) * pull
         start = handle + pull * (depth + 0.03) + UP * 0.01
         travel = abs(self.qpos()) + 0.03
