@@ -32,8 +32,9 @@ it lies (twice at most).
 Grasps: candidates are scored by ray casts over the fingertips' and the hand's footprint (a finger or
 the palm landing on other geometry disqualifies a candidate). A bowl is taken by its rim, on one of
 its four sides (there the wall runs across the fingers), preferring the side farther from other
-objects; any other object at its centre, 3 cm below its top (never so low that the fingertips touch
-the table), with the fingers across its narrower side (world x/y span of its collision boxes).
+objects; any other object at its centre, 3 cm below its top (a flat one 1.4 cm above its bottom, where
+the fingertips reach the table), with the fingers across its narrower side (world x/y span of its
+collision boxes).
 """
 
 from __future__ import annotations
@@ -310,8 +311,9 @@ class PickPlaceExpert(Skill):
                 (np.array([obj[0] + sx * r, obj[1], top - 0.012]), 0.0) for sx in (-1.0, 1.0)
             ]
         else:
-            # 3 cm below the top, but the fingertips (1 cm below the eef) 1 cm clear of the table under a flat object
-            point = np.array([obj[0], obj[1], max(top - 0.03, bottom + 0.02)])
+            # 3 cm below the top, but for a flat object 1.4 cm above its bottom, where the fingertips reach the table
+            # (2 cm up, the pads took only the top edge of the 1.8 cm cream cheese box, and it slipped out)
+            point = np.array([obj[0], obj[1], max(top - 0.03, bottom + 0.014)])
             # the fingers close along the object's narrower side (world x or y span of its collision boxes)
             span_x, span_y = self._spans(self.goal.obj)
             narrow = 0.0 if span_x < span_y else np.pi / 2
