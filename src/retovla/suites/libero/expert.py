@@ -49,7 +49,8 @@ POSITION_GAIN = 20.0  # action units per metre of error (1 unit = 0.05 m of cont
 TILT_GAIN = 2.0  # action units per radian of tilt away from pointing straight down
 YAW_GAIN = 3.0  # action units per radian of yaw error (1 unit = 0.5 rad of controller rotation)
 DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
-PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped (the open fingers span 0.08 m)
+HAND_OPEN = 0.08  # m: the Panda's fingers fully open; a grasp across a wider span pushes the object away
+PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped
 
 
 class UnsupportedTaskError(ValueError):
@@ -318,7 +319,9 @@ class PickPlaceExpert(Skill):
             span_x, span_y = self._spans(self.goal.obj)
             narrow = 0.0 if span_x < span_y else np.pi / 2
             other = np.pi / 2 - narrow
-            return min([(point, narrow), (point, other)], key=lambda c: (self._blocked(*c), c[1] != narrow))
+            # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no)
+            sides = [(point, narrow)] + ([(point, other)] if max(span_x, span_y) < HAND_OPEN - 0.01 else [])
+            return min(sides, key=lambda c: (self._blocked(*c), c[1] != narrow))
         return min(candidates, key=lambda c: (self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2))
 
     def _make_plan(self) -> list[Waypoint]:
