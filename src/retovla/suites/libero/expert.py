@@ -12,7 +12,7 @@ with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as t
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
   first opens it.
 - `PushSkill`: `On a region` for an object wider than the open hand (a plate): pushed along the table
-  by the closed fingers against its edge, aimed live at the region's centre.
+  by the open fingers against its edge, aimed live at the region's centre.
 - `DrawerSkill`: `Open` / `Close` of a drawer (a slide joint): the hand, turned horizontal, grasps the
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
