@@ -101,6 +101,8 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_goal", 5, 0, ["PushSkill"]),
         # "put the black bowl in the bottom drawer and close it": open, in, then the drawer pushed shut
         ("libero_10", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert", "DrawerSkill"]),
+        # "put both the cream cheese box and the butter in the basket": the way to the box passes a milk carton
+        ("libero_10", 1, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):
@@ -110,6 +112,23 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         _, _, success, _ = run_expert_episode(env, seed=seed)
         assert success and env.problem._check_success()
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
+    finally:
+        env.close()
+
+
+def test_the_approach_passes_over_an_object_on_the_way():
+    """libero_10/1 seed 0: a milk carton lies on its side between the start pose and the cream cheese box. The
+    hand reaches its approach height before the end of its move, so that height clears the carton (fingertips
+    1.4 cm below the eef, 4 cm above the carton's top); the fixed 10 cm above the grasp would not."""
+    env = make_env("libero_10", 1, image_size=48, init_states=False, fast_render=True)
+    try:
+        obs, _ = env.reset(seed=0)
+        pick = TaskExpert(env.problem).primitives[0]
+        pick.act(obs["robot_state"]["eef"]["pos"], obs["robot_state"]["eef"]["mat"])  # plans from the hand's pose
+        _, milk_top, _ = pick._geom_extent("milk_1")
+        grasp, above = pick.plan[1].position, pick.plan[0].position
+        assert grasp[2] + pick.approach_height - 0.014 < milk_top + 0.04  # the old approach would sweep the carton
+        assert above[2] - 0.014 >= milk_top + 0.04 - 1e-6 and np.allclose(above[:2], grasp[:2])
     finally:
         env.close()
 

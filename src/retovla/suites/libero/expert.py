@@ -25,9 +25,9 @@ down, or horizontal for a drawer's handle) and twists it about that axis so the 
 the chosen direction (`orientation_action`), a[6] = gripper (-1 open, +1 close). Each primitive is a
 list of waypoints, each followed with a clipped proportional step until the end effector is within
 tolerance, a step limit runs out, or (for a joint) LIBERO's test of the joint holds. Pick-and-place:
-above the grasp, down, close, a slow first lift, up, above the target, down, open, up; while carrying,
-the object (not the hand) is aimed at the target; an object lost on the way is grasped again from where
-it lies (twice at most).
+above the grasp (high enough to pass over the other objects on the way), down, close, a slow first
+lift, up, above the target, down, open, up; while carrying, the object (not the hand) is aimed at the
+target; an object lost on the way is grasped again from where it lies (twice at most).
 
 Grasps: candidates are scored by ray casts over the fingertips' and the hand's footprint (a finger or
 the palm landing on other geometry disqualifies a candidate). A bowl is taken by its rim, on one of
@@ -145,6 +145,7 @@ class Skill:
         self.env = env
         self.plan: list[Waypoint] | None = None
         self.index = self.steps_in_waypoint = self.held_for = 0
+        self.hand = np.zeros(3)  # the end effector's position at the latest step (where a new plan starts from)
 
     def _make_plan(self) -> list[Waypoint]:
         raise NotImplementedError
@@ -177,6 +178,7 @@ class Skill:
 
     def act(self, eef: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
         """(7,) action for the end effector at `eef` (3,) with orientation matrix `eef_mat` (3, 3)."""
+        self.hand = np.array(eef, dtype=float)
         if self.plan is None:
             self.plan = self._make_plan()
         action = np.zeros(7, dtype=np.float32)
@@ -224,42 +226,52 @@ class PickPlaceExpert(Skill):
         self.spot = np.zeros(2)  # where in the target region the object goes, from the region's centre
         self.held_offset = np.zeros(3)  # the object's position minus the grasp point, at the grasp
 
-    def _geom_extent(self, name: str) -> tuple[float, float, float]:
-        """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame.
+    def _boxes(self, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(world centre (3,), world-axis half extents (3,)) of each collision geom of a body.
 
         Each geom's bounding box (`geom_aabb`, in the geom's frame) is turned into world extents with
         the geom's rotation, so a box lying flat and a standing bottle both get their true height.
         """
         model, data = self.env.sim.model._model, self.env.sim.data._data
-        root = self._body_id(name)
-        radius, top, bottom = 0.0, -np.inf, np.inf
-        centre = data.xpos[root]
-        for g in range(model.ngeom):
-            if not self._owned_by(g, name) or model.geom_contype[g] == 0:
-                continue
-            rotation = data.geom_xmat[g].reshape(3, 3)
-            local_centre, half = model.geom_aabb[g][:3], model.geom_aabb[g][3:]
-            world_centre = data.geom_xpos[g] + rotation @ local_centre
-            extent = np.abs(rotation) @ half  # world-axis half extents of the rotated box
-            radius = max(radius, float(np.linalg.norm(world_centre[:2] - centre[:2])))  # a bowl: its rim
-            top = max(top, float(world_centre[2] + extent[2]))
-            bottom = min(bottom, float(world_centre[2] - extent[2]))
-        if not np.isfinite(top):
-            top = bottom = float(centre[2])
-        return radius, top, bottom
-
-    def _spans(self, name: str) -> tuple[float, float]:
-        """World x and y spans (m) of a body's collision geoms' bounding boxes."""
-        model, data = self.env.sim.model._model, self.env.sim.data._data
-        low, high = np.full(2, np.inf), np.full(2, -np.inf)
+        boxes = []
         for g in range(model.ngeom):
             if not self._owned_by(g, name) or model.geom_contype[g] == 0:
                 continue
             rotation = data.geom_xmat[g].reshape(3, 3)
             centre = data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3]
-            extent = np.abs(rotation) @ model.geom_aabb[g][3:]
-            low, high = np.minimum(low, centre[:2] - extent[:2]), np.maximum(high, centre[:2] + extent[:2])
+            boxes.append((centre, np.abs(rotation) @ model.geom_aabb[g][3:]))
+        return boxes
+
+    def _geom_extent(self, name: str) -> tuple[float, float, float]:
+        """(largest horizontal distance of a collision geom's centre from the body, top z, bottom z), world frame."""
+        boxes, origin = self._boxes(name), self.position(name)
+        if not boxes:
+            return 0.0, float(origin[2]), float(origin[2])
+        radius = max(float(np.linalg.norm(c[:2] - origin[:2])) for c, _ in boxes)  # a bowl: its rim
+        return radius, max(float(c[2] + h[2]) for c, h in boxes), min(float(c[2] - h[2]) for c, h in boxes)
+
+    def _spans(self, name: str) -> tuple[float, float]:
+        """World x and y spans (m) of a body's collision geoms' bounding boxes."""
+        boxes = self._boxes(name)
+        low = np.min([c[:2] - h[:2] for c, h in boxes], axis=0)
+        high = np.max([c[:2] + h[:2] for c, h in boxes], axis=0)
         return float(high[0] - low[0]), float(high[1] - low[1])
+
+    def _top_along(self, start: np.ndarray, end: np.ndarray, reach: float = 0.1) -> float:
+        """Highest top (z) of the other objects whose collision boxes come within `reach` (the hand's half
+        length along its fingers) of the segment `start` -> `end` in the xy plane; -inf when none does."""
+        a, b = start[:2], end[:2]
+        length = max(float(np.linalg.norm(b - a)), 1e-9)
+        top = -np.inf
+        for name in self.env.objects_dict:
+            if name == self.goal.obj:
+                continue
+            for centre, half in self._boxes(name):
+                t = np.clip((centre[:2] - a) @ (b - a) / length**2, 0.0, 1.0)
+                gap = np.linalg.norm(centre[:2] - (a + t * (b - a))) - max(half[0], half[1])
+                if gap < reach:
+                    top = max(top, float(centre[2] + half[2]))
+        return top
 
     # --- plan ----------------------------------------------------------------------------------------
     def _owned_by(self, geom: int, name: str) -> bool:
@@ -346,8 +358,12 @@ class PickPlaceExpert(Skill):
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
+        # above the grasp, high enough that the fingertips (1.4 cm below the eef) pass 4 cm over every other
+        # object near the way there: the hand reaches its height before the end of its move (each axis is
+        # clipped alone), and a lower pass dragged a milk carton lying beside the cream cheese onto it (10/1)
+        above = max(grasp[2] + self.approach_height, self._top_along(self.hand, grasp) + 0.055)
         return [
-            wp(grasp + np.array([0, 0, self.approach_height]), GRIPPER_OPEN, tolerance=0.015, max_steps=80),
+            wp([grasp[0], grasp[1], above], GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
             wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
             wp(grasp + np.array([0, 0, 0.04]), GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
