@@ -118,17 +118,19 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
 
 def test_the_approach_passes_over_an_object_on_the_way():
     """libero_10/1 seed 0: a milk carton lies on its side between the start pose and the cream cheese box. The
-    hand reaches its approach height before the end of its move, so that height clears the carton (fingertips
-    1.4 cm below the eef, 4 cm above the carton's top); the fixed 10 cm above the grasp would not."""
+    hand reaches a waypoint's height before the end of its move, so it first passes over the box high enough to
+    clear the carton (fingertips 1.4 cm below the eef, 4 cm above the carton's top), then goes down to the usual
+    10 cm above the grasp, which alone would not clear it."""
     env = make_env("libero_10", 1, image_size=48, init_states=False, fast_render=True)
     try:
         obs, _ = env.reset(seed=0)
         pick = TaskExpert(env.problem).primitives[0]
         pick.act(obs["robot_state"]["eef"]["pos"], obs["robot_state"]["eef"]["mat"])  # plans from the hand's pose
         _, milk_top, _ = pick._geom_extent("milk_1")
-        grasp, above = pick.plan[1].position, pick.plan[0].position
-        assert grasp[2] + pick.approach_height - 0.014 < milk_top + 0.04  # the old approach would sweep the carton
-        assert above[2] - 0.014 >= milk_top + 0.04 - 1e-6 and np.allclose(above[:2], grasp[:2])
+        over, above, grasp = (w.position for w in pick.plan[:3])
+        assert np.allclose(above, grasp + np.array([0, 0, pick.approach_height]))  # the descent starts 10 cm up
+        assert above[2] - 0.014 < milk_top + 0.04  # a pass at that height would sweep the carton
+        assert over[2] - 0.014 >= milk_top + 0.04 - 1e-6 and np.allclose(over[:2], grasp[:2])
     finally:
         env.close()
 

@@ -358,21 +358,28 @@ class PickPlaceExpert(Skill):
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
-        # above the grasp, high enough that the fingertips (1.4 cm below the eef) pass 4 cm over every other
-        # object near the way there: the hand reaches its height before the end of its move (each axis is
-        # clipped alone), and a lower pass dragged a milk carton lying beside the cream cheese onto it (10/1)
-        above = max(grasp[2] + self.approach_height, self._top_along(self.hand, grasp) + 0.055)
+        above = grasp + np.array([0, 0, self.approach_height])
         return [
-            wp([grasp[0], grasp[1], above], GRIPPER_OPEN, tolerance=0.015, max_steps=80),
+            *self._pass_over(above, wp),
+            wp(above, GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
             wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
             wp(grasp + np.array([0, 0, 0.04]), GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
             wp([grasp[0], grasp[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
             wp([*place_xy, carry_z], GRIPPER_CLOSED, tolerance=0.01, max_steps=80, carry=True),
             wp([*place_xy, release_z], GRIPPER_CLOSED, tolerance=0.008, max_steps=50, carry=True),
-            wp([*place_xy, release_z], GRIPPER_OPEN, tolerance=1.0, hold_steps=8),
-            wp([*place_xy, carry_z], GRIPPER_OPEN, tolerance=0.02, max_steps=40),
+            # opened where the carry brought it (aimed at the target's live pose), then straight up
+            wp(grasp, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
+            wp(grasp, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=np.array([0, 0, carry_z - release_z])),
         ]
+
+    def _pass_over(self, above: np.ndarray, wp: Callable[..., Waypoint]) -> list[Waypoint]:
+        """[] or a waypoint over `above` high enough that the fingertips (1.4 cm below the eef) pass 4 cm over
+        every other object near the way there. The hand reaches a waypoint's height before the end of its move
+        (each axis is clipped alone), and the pass at `above` dragged a milk carton, lying between the start
+        pose and the cream cheese box, onto the box (10/1)."""
+        high = self._top_along(self.hand, above) + 0.055
+        return [wp([above[0], above[1], high], GRIPPER_OPEN, tolerance=0.015, max_steps=80)] if high > above[2] else []
 
     def _spot(self) -> np.ndarray:
         """Offset (2,) from the target's centre to put the object at: 0; in a drawer, the middle of its
