@@ -17,9 +17,9 @@ and whether the rate reaches the issue's 90%; a seed run twice counts once (its 
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -30,12 +30,12 @@ from retovla.suites.libero.env import make_env
 from retovla.suites.libero.expert import UnsupportedTaskError
 
 
-def episodes(spec: str):
-    suite, task, seeds = spec.split(":")
-    env = make_env(suite, int(task), image_size=64, init_states=False, fast_render=True)
+def episodes(suite: str, task: int, seeds: list[int]):
+    """One row (dict) per episode of `task` of `suite`, from each training seed's random placement."""
+    env = make_env(suite, task, image_size=64, init_states=False, fast_render=True)
     try:
-        for seed in map(int, seeds.split(",")):
-            started, row = time.perf_counter(), {"suite": suite, "task": int(task), "seed": seed}
+        for seed in seeds:
+            started, row = time.perf_counter(), {"suite": suite, "task": task, "seed": seed}
             try:
                 _, _, success, steps = run_expert_episode(env, seed)
                 row.update(success=bool(success), predicate_at_end=bool(env.problem._check_success()), steps=steps)
@@ -88,10 +88,31 @@ def rate_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def task_spec(text: str) -> tuple[str, int, list[int]]:
+    """`suite:task:seeds` -> (suite, task, seeds), e.g. `libero_goal:0:0,1,2`."""
+    try:
+        suite, task, seeds = text.split(":")
+        return suite, int(task), [int(seed) for seed in seeds.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not suite:task:seeds (e.g. libero_goal:0:0,1,2: the task's index, comma-separated seeds)"
+        ) from None
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("specs", nargs="*", type=task_spec, metavar="suite:task:seeds", help="episodes to run")
+    p.add_argument("--table", nargs="+", metavar="FILE", help="print the rate table of these JSON-line files instead")
+    args = p.parse_args(argv)
+    if bool(args.specs) == bool(args.table):
+        p.error("give either suite:task:seeds arguments (run episodes) or --table FILE ... (print their table)")
+    return args
+
+
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["--table"]:
-        print(rate_table(read_rows(sys.argv[2:])), end="")
-        sys.exit(0)
-    for spec in sys.argv[1:]:
-        for row in episodes(spec):
+    args = parse_args()
+    if args.table:
+        print(rate_table(read_rows(args.table)), end="")
+    for spec in args.specs:
+        for row in episodes(*spec):
             print(json.dumps(row), flush=True)

@@ -159,3 +159,25 @@ def test_the_rate_table_counts_each_seed_once_and_names_failures_and_refusals(tm
     assert table[2] == "| 10/9 | y | refused | | no | | under its fixture's roof |"
     assert table[3] == "| goal/0 | x | 10/10 | [72%, 100%] | yes | none | 120 |"  # seed 3's rerun: 300 steps
     assert table[4] == "| goal/1 | x | 0/1 | [0%, 79%] | no | 0 |  |"
+
+
+def test_the_rates_script_reads_its_arguments_and_names_a_malformed_one():
+    """benchmarks/libero_expert_rates.py: `suite:task:seeds` arguments parsed, or --table files; a malformed
+    argument or neither kind is an error that shows the form expected."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "libero_expert_rates.py"
+    spec = importlib.util.spec_from_file_location("libero_expert_rates", path)
+    rates = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rates)
+    assert rates.parse_args(["libero_goal:0:0,1,2", "libero_10:3:4"]).specs == [
+        ("libero_goal", 0, [0, 1, 2]),
+        ("libero_10", 3, [4]),
+    ]
+    assert rates.parse_args(["--table", "a.jsonl", "b.jsonl"]).table == ["a.jsonl", "b.jsonl"]
+    for bad in (["libero_goal:0"], ["libero_goal:x:0"], []):
+        with pytest.raises(SystemExit):
+            rates.parse_args(bad)
+    with pytest.raises(Exception, match="suite:task:seeds"):
+        rates.task_spec("libero_goal:0")
