@@ -10,6 +10,8 @@ Run: `.venv/bin/python benchmarks/libero_paper_skills.py`
 
 from __future__ import annotations
 
+import argparse
+
 from retovla.suites.libero.skills import CATEGORIES, benchmark_skills
 
 PAPER_CHANGES = {
@@ -38,4 +40,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     main()
