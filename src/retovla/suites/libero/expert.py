@@ -368,8 +368,9 @@ class PickPlaceExpert(Skill):
             wp([grasp[0], grasp[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
             wp([*place_xy, carry_z], GRIPPER_CLOSED, tolerance=0.01, max_steps=80, carry=True),
             wp([*place_xy, release_z], GRIPPER_CLOSED, tolerance=0.008, max_steps=50, carry=True),
-            # opened where the carry brought it (aimed at the target's live pose), then straight up
-            wp(grasp, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
+            # opened while still aiming the object at the target's live position (a carry that ran out of steps
+            # short of it is finished there), then straight up
+            wp([*place_xy, release_z], GRIPPER_OPEN, tolerance=1.0, hold_steps=8, carry=True),
             wp(grasp, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=np.array([0, 0, carry_z - release_z])),
         ]
 
