@@ -135,17 +135,24 @@ def test_the_approach_passes_over_an_object_on_the_way():
         env.close()
 
 
-def test_the_rate_table_counts_each_seed_once_and_names_failures_and_refusals(tmp_path):
-    """benchmarks/libero_expert_rates.py --table on known lines: LIBERO's own stdout lines and a half line
-    skipped, a rerun seed counted once (its last line), the Wilson interval, the 90% mark, a refusal."""
+def _rates_script():
+    """benchmarks/libero_expert_rates.py as a module (benchmarks/ is not a package)."""
     import importlib.util
-    import json
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "libero_expert_rates.py"
     spec = importlib.util.spec_from_file_location("libero_expert_rates", path)
     rates = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rates)
+    return rates
+
+
+def test_the_rate_table_counts_each_seed_once_and_names_failures_and_refusals(tmp_path):
+    """benchmarks/libero_expert_rates.py --table on known lines: LIBERO's own stdout lines and a half line
+    skipped, a rerun seed counted once (its last line), the Wilson interval, the 90% mark, a refusal."""
+    import json
+
+    rates = _rates_script()
 
     def row(task, seed, success, steps=100):
         return {"suite": "libero_goal", "task": task, "seed": seed, "success": success, "steps": steps, "language": "x"}
@@ -164,13 +171,7 @@ def test_the_rate_table_counts_each_seed_once_and_names_failures_and_refusals(tm
 def test_the_rates_script_reads_its_arguments_and_names_a_malformed_one():
     """benchmarks/libero_expert_rates.py: `suite:task:seeds` arguments parsed, or --table files; a malformed
     argument or neither kind is an error that shows the form expected."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "libero_expert_rates.py"
-    spec = importlib.util.spec_from_file_location("libero_expert_rates", path)
-    rates = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rates)
+    rates = _rates_script()
     assert rates.parse_args(["libero_goal:0:0,1,2", "libero_10:3:4"]).specs == [
         ("libero_goal", 0, [0, 1, 2]),
         ("libero_10", 3, [4]),
