@@ -10,9 +10,14 @@ from retovla.suites.libero.demos import run_expert_episode
 from retovla.suites.libero.env import SUITES, make_env, task_goals
 from retovla.suites.libero.expert import (
     DOWN,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    STALL_STEPS,
     Goal,
+    Skill,
     TaskExpert,
     UnsupportedTaskError,
+    Waypoint,
     orientation_action,
     parse_goals,
 )
@@ -65,6 +70,33 @@ def test_pointing_down_the_orientation_action_is_the_tilt_and_yaw_of_before():
         np.testing.assert_allclose(turn, [2.0 * tilt[0], 2.0 * tilt[1], 3.0 * yaw], atol=1e-9)
 
 
+def test_a_stalled_hand_moves_on_before_the_step_limit_but_a_hold_is_not_cut():
+    """A hand that stops short of its waypoint (the arm stretched to where the controller stalls) moves on after
+    `stall_steps` still steps, not `max_steps`; a hold, reached at once, still waits its `hold_steps`."""
+
+    class Plan(Skill):
+        def __init__(self, stall_steps: int) -> None:
+            super().__init__(env=None)
+            self.stall_steps = stall_steps
+
+        def _make_plan(self) -> list[Waypoint]:
+            far = Waypoint(np.array([0.1, 0.0, 1.0]), GRIPPER_OPEN, max_steps=60, stall_steps=self.stall_steps)
+            hold = Waypoint(np.zeros(3), GRIPPER_CLOSED, tolerance=1.0, hold_steps=15, stall_steps=self.stall_steps)
+            return [far, hold]
+
+    down = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # pointing down, fingers along y
+
+    def steps_per_waypoint(skill: Skill) -> list[int]:
+        counts = [0, 0]
+        while not skill.done:
+            counts[skill.index] += 1
+            skill.act(np.zeros(3), down)  # the hand never moves
+        return counts
+
+    assert steps_per_waypoint(Plan(stall_steps=STALL_STEPS)) == [STALL_STEPS + 1, 16]
+    assert steps_per_waypoint(Plan(stall_steps=0)) == [60, 16]  # without it the far waypoint waits its limit
+
+
 def test_a_horizontal_target_tilts_the_hand_towards_it_and_twists_about_it():
     hand_down = np.diag([1.0, -1.0, -1.0])  # fingers closing along x
     into_cabinet = np.array([0.0, -1.0, 0.0])
@@ -103,6 +135,9 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_10", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert", "DrawerSkill"]),
         # "put both the cream cheese box and the butter in the basket": the way to the box passes a milk carton
         ("libero_10", 1, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
+        # a bowl far from the robot: the stretched arm stalls on the lift and the carry; waiting each waypoint's
+        # step limit out ended the episode at LIBERO's 280 steps, one step short of the release
+        ("libero_spatial", 6, 5, ["PickPlaceExpert"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):

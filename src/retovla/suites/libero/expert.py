@@ -48,6 +48,8 @@ GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
 POSITION_GAIN = 20.0  # action units per metre of error (1 unit = 0.05 m of controller motion)
 TILT_GAIN = 2.0  # action units per radian of tilt away from pointing straight down
 YAW_GAIN = 3.0  # action units per radian of yaw error (1 unit = 0.5 rad of controller rotation)
+STALL_DISTANCE = 0.002  # metres: a hand that moves less than this over a waypoint's `stall_steps` has stalled
+STALL_STEPS = 10  # a pick-and-place waypoint's `stall_steps`
 DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
 HAND_OPEN = 0.08  # m: the Panda's fingers fully open; a grasp across a wider span pushes the object away
 PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped
@@ -108,6 +110,9 @@ class Waypoint:
     finger_angle: float = np.pi / 2  # direction the fingers close along, in the xy plane (start pose: y)
     speed: float = 1.0  # largest action magnitude per axis (0.25: the first centimetres of a lift)
     until: Callable[[], bool] | None = None  # move on as soon as this holds (a joint far enough)
+    # > 0: move on once the hand has stalled this many steps short of the waypoint (the controller at the edge
+    # of the arm's reach, the elbow straight: waiting until `max_steps` gains nothing but time)
+    stall_steps: int = 0
     offset: np.ndarray | None = None  # instead of `position`: this far from where the hand is when it starts
     approach: np.ndarray = field(default_factory=DOWN.copy)  # where the hand points (horizontal: fingers along z)
     level_fingers: bool = False  # a horizontal hand's fingers close along `finger_angle`, not along z
@@ -146,6 +151,7 @@ class Skill:
         self.plan: list[Waypoint] | None = None
         self.index = self.steps_in_waypoint = self.held_for = 0
         self.hand = np.zeros(3)  # the end effector's position at the latest step (where a new plan starts from)
+        self.still_at, self.still_for = np.zeros(3), 0  # where the hand last moved STALL_DISTANCE from, steps since
 
     def _make_plan(self) -> list[Waypoint]:
         raise NotImplementedError
@@ -201,11 +207,19 @@ class Skill:
         reached = np.linalg.norm(error) <= wp.tolerance and aligned
         if reached:
             self.held_for += 1
-        finished = wp.until is not None and wp.until()
+        finished = (wp.until is not None and wp.until()) or (not reached and self._stalled(wp, eef))
         if finished or (reached and self.held_for > wp.hold_steps) or self.steps_in_waypoint >= wp.max_steps:
             self.index += 1
             self.steps_in_waypoint = self.held_for = 0
         return action
+
+    def _stalled(self, wp: Waypoint, eef: np.ndarray) -> bool:
+        """True once the hand, short of `wp`, has moved less than STALL_DISTANCE over its last `stall_steps` steps."""
+        if self.steps_in_waypoint == 1 or np.linalg.norm(eef - self.still_at) > STALL_DISTANCE:
+            self.still_at, self.still_for = np.array(eef, dtype=float), 0
+        else:
+            self.still_for += 1
+        return wp.stall_steps > 0 and self.still_for >= wp.stall_steps
 
 
 class PickPlaceExpert(Skill):
@@ -356,6 +370,8 @@ class PickPlaceExpert(Skill):
         place_xy = target[:2] + self.spot - offset[:2]
 
         def wp(position, gripper, **kw) -> Waypoint:
+            # far objects stretch the arm to where the controller stalls; a hold waits for the gripper, not the hand
+            kw = {"stall_steps": 0 if kw.get("hold_steps") else STALL_STEPS, **kw}
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
         above = grasp + np.array([0, 0, self.approach_height])
