@@ -92,15 +92,17 @@ class ExperimentSettings:
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000, "val_episodes": 10},
-    # LIBERO-Spatial, all 10 tasks: 10 scripted demos per task at 64 px, evaluation on init states 0-1
+    # one LIBERO-Spatial task, the budget where SmolVLA learns on 2 CPU cores in about 2 h (docs/libero.md, "A CPU
+    # preset that learns"): 50 scripted demos at 64 px, 4000 steps; test on init states 0-19
     "libero": {
         "suite": "libero:libero_spatial",
-        "episodes_per_task": 10,
+        "tasks": "0",
+        "episodes_per_task": 50,
         "action_noise": 0.0,
-        "steps": 2000,
-        "eval_episodes": 2,
+        "steps": 4000,
+        "eval_episodes": 20,
         "eval_episode_length": 280,
-        "val_episodes": 1,
+        "val_episodes": 5,
     },
     "libero-stats": {
         "suite": "libero:libero_spatial",
