@@ -92,8 +92,9 @@ class ExperimentSettings:
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000, "val_episodes": 10},
-    # one LIBERO-Spatial task, the budget where SmolVLA learns on 2 CPU cores in about 2 h (docs/libero.md, "A CPU
-    # preset that learns"): 50 scripted demos at 64 px, 4000 steps; test on init states 0-19
+    # one LIBERO-Spatial task, the budget where SmolVLA learns on 2 CPU cores in about 2 h (docs/libero.md, "The
+    # `libero` preset: a CPU budget where SmolVLA learns"): 50 scripted demos at 64 px, 4000 steps; test on init
+    # states 0-19
     "libero": {
         "suite": "libero:libero_spatial",
         "tasks": "0",
