@@ -8,6 +8,11 @@ state) at 64 px with fast rendering; one JSON line per episode gives `success` (
 i.e. LIBERO's `check_success()`), `predicate_at_end` (`check_success()` asked again after the episode),
 the steps, or `refused` with the expert's reason.
 
+    .venv/bin/python benchmarks/libero_expert_rates.py --out rates libero_spatial:0:0-19 libero_goal:5:0-19
+
+writes each task's lines to `rates/<suite>_<task>.jsonl` instead, skipping the seeds that file holds
+already, so an interrupted run goes on where it stopped when started again.
+
     .venv/bin/python benchmarks/libero_expert_rates.py --table rates/*.jsonl > rates.md
 
 prints the per-task table of such lines (several files, one task per file or mixed): successes / attempts
@@ -88,21 +93,49 @@ def rate_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def seed_list(text: str) -> list[int]:
+    """`0,1,2` or `0-19` or a mix (`0-4,7`) -> the seeds in order."""
+    seeds = []
+    for part in text.split(","):
+        first, _, last = part.partition("-")
+        seeds += range(int(first), int(last or first) + 1)
+    return seeds
+
+
 def task_spec(text: str) -> tuple[str, int, list[int]]:
-    """`suite:task:seeds` -> (suite, task, seeds), e.g. `libero_goal:0:0,1,2`."""
+    """`suite:task:seeds` -> (suite, task, seeds), e.g. `libero_goal:0:0,1,2` or `libero_goal:0:0-19`."""
     try:
         suite, task, seeds = text.split(":")
-        return suite, int(task), [int(seed) for seed in seeds.split(",")]
+        return suite, int(task), seed_list(seeds)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r} is not suite:task:seeds (e.g. libero_goal:0:0,1,2: the task's index, comma-separated seeds)"
+            f"{text!r} is not suite:task:seeds (e.g. libero_goal:0:0,1,2 or libero_goal:0:0-19: the task's index,"
+            " then seeds, comma-separated or as a range)"
         ) from None
+
+
+def run_to_folder(out: Path, suite: str, task: int, seeds: list[int]) -> None:
+    """Append the episodes of the seeds `out/<suite>_<task>.jsonl` does not hold yet to that file."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{suite}_{task}.jsonl"
+    done = {row["seed"] for row in read_rows([str(path)])} if path.exists() else set()
+    todo = [seed for seed in seeds if seed not in done]
+    if todo:
+        with path.open("a") as file:
+            if path.stat().st_size and not path.read_text().endswith("\n"):
+                file.write("\n")  # a killed run's half line stays a line of its own, skipped when read
+            for row in episodes(suite, task, todo):
+                file.write(json.dumps(row) + "\n")
+                file.flush()
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("specs", nargs="*", type=task_spec, metavar="suite:task:seeds", help="episodes to run")
     p.add_argument("--table", nargs="+", metavar="FILE", help="print the rate table of these JSON-line files instead")
+    p.add_argument(
+        "--out", type=Path, metavar="DIR", help="append to DIR/<suite>_<task>.jsonl, skipping seeds it holds already"
+    )
     args = p.parse_args(argv)
     if bool(args.specs) == bool(args.table):
         p.error("give either suite:task:seeds arguments (run episodes) or --table FILE ... (print their table)")
@@ -114,5 +147,8 @@ if __name__ == "__main__":
     if args.table:
         print(rate_table(read_rows(args.table)), end="")
     for spec in args.specs:
+        if args.out:
+            run_to_folder(args.out, *spec)
+            continue
         for row in episodes(*spec):
             print(json.dumps(row), flush=True)

@@ -217,3 +217,27 @@ def test_the_rates_script_reads_its_arguments_and_names_a_malformed_one():
             rates.parse_args(bad)
     with pytest.raises(Exception, match="suite:task:seeds"):
         rates.task_spec("libero_goal:0")
+    assert rates.task_spec("libero_goal:5:0-3,7") == ("libero_goal", 5, [0, 1, 2, 3, 7])
+
+
+def test_the_rates_script_resumes_a_folder_without_rerunning_its_seeds(tmp_path, monkeypatch):
+    """--out DIR: a second call with more seeds runs only those the task's file lacks (a half line, left by a
+    killed run, is not a seed done) and appends them; nothing already written is lost."""
+
+    rates = _rates_script()
+    ran = []
+
+    def fake_episodes(suite, task, seeds):
+        ran.append(list(seeds))
+        for seed in seeds:
+            yield {"suite": suite, "task": task, "seed": seed, "success": True, "steps": 1, "language": "x"}
+
+    monkeypatch.setattr(rates, "episodes", fake_episodes)
+    rates.run_to_folder(tmp_path, "libero_goal", 5, [0, 1])
+    with (tmp_path / "libero_goal_5.jsonl").open("a") as file:
+        file.write('{"suite": "libero_goal", "task": 5, "se')
+    rates.run_to_folder(tmp_path, "libero_goal", 5, [0, 1, 2, 3])
+    rates.run_to_folder(tmp_path, "libero_goal", 5, [0, 1, 2, 3])
+    assert ran == [[0, 1], [2, 3]]
+    seeds = [row["seed"] for row in rates.read_rows([str(tmp_path / "libero_goal_5.jsonl")])]
+    assert seeds == [0, 1, 2, 3]
