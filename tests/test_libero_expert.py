@@ -138,6 +138,9 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         # a bowl far from the robot: the stretched arm stalls on the lift and the carry; waiting each waypoint's
         # step limit out ended the episode at LIBERO's 280 steps, one step short of the release
         ("libero_spatial", 6, 5, ["PickPlaceExpert"]),
+        # "open the top drawer and put the bowl inside": the bowl stands in front of the drawer, which opened
+        # fully would reach over it; opened part way, the rim grasp that keeps the hand off it
+        ("libero_goal", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):
@@ -147,6 +150,27 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         _, _, success, _ = run_expert_episode(env, seed=seed)
         assert success and env.problem._check_success()
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("suite, task, part_way", [("libero_goal", 3, True), ("libero_10", 3, False)])
+def test_a_drawer_that_would_stand_over_the_object_opens_only_as_far_as_the_object_needs(suite, task, part_way):
+    """goal/3: LIBERO places the bowl in front of the top drawer, which fully open would reach over it (10 cm above
+    its rim): the drawer is pulled the bowl's span along the pull and 1.5 cm, and the grasp keeps the hand's
+    footprint off the drawer; 10/3's bowl stands clear of its drawer, which opens fully (its plan is empty: LIBERO
+    starts it open)."""
+    env = make_env(suite, task, image_size=48, init_states=False, fast_render=True)
+    try:
+        env.reset(seed=0)
+        drawer, _, pick = TaskExpert(env.problem).primitives[:3]
+        assert (drawer.opening is not None) == part_way and (pick.keep_off is drawer) == part_way
+        if part_way:
+            span_x, span_y = pick._spans(pick.goal.obj)
+            pull = np.abs(drawer._pull_direction())
+            assert drawer.opening == pytest.approx(pull[0] * span_x + pull[1] * span_y + 0.015)
+            assert 0.10 < drawer.opening < 0.14  # the bowl's 10.7 cm, short of LIBERO's "open" (0.14-0.16 m)
+            assert drawer.over(pick._boxes(pick.goal.obj))  # fully open, it would stand over the bowl
     finally:
         env.close()
 

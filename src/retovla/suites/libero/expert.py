@@ -53,6 +53,8 @@ STALL_STEPS = 10  # a pick-and-place waypoint's `stall_steps`
 DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
 HAND_OPEN = 0.08  # m: the Panda's fingers fully open; a grasp across a wider span pushes the object away
 PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped
+DRAWER_MARGIN = 0.015  # m: a drawer opened only as far as an object needs is opened its span and this
+DRAWER_LIFT = 0.08  # m: the carry's height above the release into a part-opened drawer (else lift_height)
 
 
 class UnsupportedTaskError(ValueError):
@@ -239,6 +241,8 @@ class PickPlaceExpert(Skill):
         self.regrasps = 0
         self.spot = np.zeros(2)  # where in the target region the object goes, from the region's centre
         self.held_offset = np.zeros(3)  # the object's position minus the grasp point, at the grasp
+        # a drawer opened over the object (`_drawer_for`): grasps whose hand would meet it come last
+        self.keep_off: DrawerSkill | None = None
 
     def _boxes(self, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
         """(world centre (3,), world-axis half extents (3,)) of each collision geom of a body.
@@ -320,6 +324,27 @@ class PickPlaceExpert(Skill):
                 hits += 1
         return hits
 
+    def _meets_drawer(self, point: np.ndarray, finger_angle: float) -> bool:
+        """Whether the hand's footprint at a grasp (0.1 m either side of `point` along the fingers, 0.03 m
+        across, as in `_blocked`) overlaps, in the xy plane, a box of `keep_off` (the drawer) standing more
+        than 4 cm above `point`: a box test, where `_blocked`'s rays missed the 6 mm side wall of goal/3's
+        drawer. Separating axes: the world x and y (the boxes') and the hand's two."""
+        if self.keep_off is None:
+            return False
+        along = np.array([np.cos(finger_angle), np.sin(finger_angle)])
+        across = np.array([-along[1], along[0]])
+        axes = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), along, across)
+
+        def overlaps(centre: np.ndarray, half: np.ndarray) -> bool:
+            gap = centre[:2] - point[:2]
+            return all(
+                abs(gap @ axis) <= 0.1 * abs(along @ axis) + 0.03 * abs(across @ axis) + np.abs(axis) @ half[:2]
+                for axis in axes
+            )
+
+        boxes = self.keep_off._moving_geoms()
+        return any(centre[2] + half[2] > point[2] + 0.04 and overlaps(centre, half) for centre, half in boxes)
+
     def _clearance(self, point: np.ndarray) -> float:
         """Horizontal distance from `point` to the nearest object other than the one picked."""
         others = [n for n in self.env.objects_dict if n != self.goal.obj]
@@ -337,6 +362,10 @@ class PickPlaceExpert(Skill):
             candidates = [(np.array([obj[0], obj[1] + sy * r, top - 0.012]), np.pi / 2) for sy in (-1.0, 1.0)] + [
                 (np.array([obj[0] + sx * r, obj[1], top - 0.012]), 0.0) for sx in (-1.0, 1.0)
             ]
+            if self.keep_off is not None:  # under a drawer (goal/3) the four sides all meet it: every 15 degrees
+                angles = np.radians(np.arange(0.0, 360.0, 15.0))
+                candidates = [(obj + np.array([r * np.cos(a), r * np.sin(a), 0.0]), a) for a in angles]
+                candidates = [(np.array([c[0], c[1], top - 0.012]), a) for c, a in candidates]
         else:
             # 3 cm below the top, but for a flat object 1.4 cm above its bottom, where the fingertips reach the table
             # (2 cm up, the pads took only the top edge of the 1.8 cm cream cheese box, and it slipped out)
@@ -347,8 +376,11 @@ class PickPlaceExpert(Skill):
             other = np.pi / 2 - narrow
             # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no)
             sides = [(point, narrow)] + ([(point, other)] if max(span_x, span_y) < HAND_OPEN - 0.01 else [])
-            return min(sides, key=lambda c: (self._blocked(*c), c[1] != narrow))
-        return min(candidates, key=lambda c: (self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2))
+            return min(sides, key=lambda c: (self._meets_drawer(*c), self._blocked(*c), c[1] != narrow))
+        return min(
+            candidates,
+            key=lambda c: (self._meets_drawer(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
+        )
 
     def _make_plan(self) -> list[Waypoint]:
         grasp, angle = self._grasp()
@@ -365,7 +397,9 @@ class PickPlaceExpert(Skill):
             target_top = target[2] + 0.02  # drop into a container from just above its floor level
         # release height: object bottom `place_clearance` above the target's top
         release_z = target_top + self.place_clearance + (grasp[2] - obj_bottom)
-        carry_z = max(release_z, grasp[2]) + self.lift_height
+        # over a part-opened drawer (goal/3) lower: its far side stretches the arm, and every step counts there
+        lift = self.lift_height if self.keep_off is None else DRAWER_LIFT
+        carry_z = max(release_z, grasp[2]) + lift
         self.spot = self._spot()
         place_xy = target[:2] + self.spot - offset[:2]
 
@@ -375,13 +409,18 @@ class PickPlaceExpert(Skill):
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
         above = grasp + np.array([0, 0, self.approach_height])
+        lifted = grasp + np.array([0, 0, 0.04])
+        shift = self._out_from_under()  # zeros unless a drawer stands over the object
+        out = lifted + np.array([shift[0], shift[1], 0.0])
+        move_out = [wp(out, GRIPPER_CLOSED, tolerance=0.01, max_steps=30)] if np.any(shift) else []
         return [
             *self._pass_over(above, wp),
             wp(above, GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
             wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
-            wp(grasp + np.array([0, 0, 0.04]), GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
-            wp([grasp[0], grasp[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
+            wp(lifted, GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
+            *move_out,  # from under the drawer, before rising
+            wp([out[0], out[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
             wp([*place_xy, carry_z], GRIPPER_CLOSED, tolerance=0.01, max_steps=80, carry=True),
             wp([*place_xy, release_z], GRIPPER_CLOSED, tolerance=0.008, max_steps=50, carry=True),
             # opened while still aiming the object at the target's live position (a carry that ran out of steps
@@ -389,6 +428,22 @@ class PickPlaceExpert(Skill):
             wp([*place_xy, release_z], GRIPPER_OPEN, tolerance=1.0, hold_steps=8, carry=True),
             wp(grasp, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=np.array([0, 0, carry_z - release_z])),
         ]
+
+    def _out_from_under(self) -> np.ndarray:
+        """(2,) the shortest shift along world x or y that takes the object's footprint (the xy bounding box of
+        its collision boxes) 1 cm clear of `keep_off`'s (the drawer over it, which a straight lift would hit);
+        zeros when there is none."""
+        if self.keep_off is None:
+            return np.zeros(2)
+        boxes, drawer = self._boxes(self.goal.obj), self.keep_off._moving_geoms()
+        low, high = (np.min([c[:2] - h[:2] for c, h in boxes], axis=0), np.max([c[:2] + h[:2] for c, h in boxes], 0))
+        d_low = np.min([c[:2] - h[:2] for c, h in drawer], axis=0) - 0.01
+        d_high = np.max([c[:2] + h[:2] for c, h in drawer], axis=0) + 0.01
+        if np.any(high <= d_low) or np.any(low >= d_high):
+            return np.zeros(2)
+        shifts = [np.array([d_low[0] - high[0], 0.0]), np.array([d_high[0] - low[0], 0.0])]
+        shifts += [np.array([0.0, d_low[1] - high[1]]), np.array([0.0, d_high[1] - low[1]])]
+        return min(shifts, key=lambda shift: float(np.linalg.norm(shift)))
 
     def _pass_over(self, above: np.ndarray, wp: Callable[..., Waypoint]) -> list[Waypoint]:
         """[] or a waypoint over `above` high enough that the fingertips (1.4 cm below the eef) pass 4 cm over
@@ -417,15 +472,18 @@ class PickPlaceExpert(Skill):
 
     def _open_part(self, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
         """Offset (2,) from a drawer region's centre to the middle of its part open to the sky: rays cast
-        up from a 9 x 9 grid over the region's top; those that meet nothing within 0.3 m (not the drawer
-        above) count. An open bottom drawer shows only its front part under the drawer above it."""
+        up from a 25 x 25 grid at the region's middle height (inside the drawer); those that meet nothing
+        within 0.3 m (not the drawer above, nor the cabinet's top) count. An open bottom drawer shows only its
+        front part under the drawer above it, a partly opened top drawer (`_drawer_for`) the part out of the
+        cabinet. (A 9 x 9 grid from the region's top, 10 cm above the top drawer, counted points under the
+        cabinet's top as open and misplaced goal/3's bowl by 2 cm.)"""
         import mujoco
 
         model, data = self.env.sim.model._model, self.env.sim.data._data
         geom, free = np.zeros(1, dtype=np.int32), []
-        for fx in np.linspace(-0.9, 0.9, 9):
-            for fy in np.linspace(-0.9, 0.9, 9):
-                start = centre + np.array([fx * half[0], fy * half[1], half[2]])
+        for fx in np.linspace(-0.9, 0.9, 25):
+            for fy in np.linspace(-0.9, 0.9, 25):
+                start = centre + np.array([fx * half[0], fy * half[1], 0.0])
                 dist = mujoco.mj_ray(model, data, start, UP, None, 1, -1, geom)
                 if dist < 0 or dist > 0.3:
                     free.append(start[:2] - centre[:2])
@@ -586,7 +644,28 @@ class DrawerSkill(Articulated):
     sweep the table on the way; an object right in front of the drawer is still in the way).
     Close: the closed fingers side by side along the handle, the hand tipped towards the cabinet, come
     down in front of the handle and push the drawer in until `is_close` holds, then back off.
+    `opening` (m, from closed): pull only this far instead of until `is_open` (see `primitives_for`).
     """
+
+    def __init__(self, env, fixture, joint: str, relation: str, opening: float | None = None) -> None:
+        super().__init__(env, fixture, joint, relation)
+        self.opening = opening
+
+    def _holds(self) -> bool:
+        if self.relation == "open" and self.opening is not None:
+            return abs(self.qpos() - self._range_mean("close")) >= self.opening
+        return super()._holds()
+
+    def over(self, boxes: list[tuple[np.ndarray, np.ndarray]]) -> bool:
+        """Whether the drawer, once open (LIBERO's `is_open`), stands over any of `boxes` ((centre, half) pairs,
+        world frame) in the xy plane."""
+        pull = self._pull_direction()
+        travel = abs(self._range_mean("open") - self.qpos())
+        return any(
+            np.all(np.abs(centre[:2] + pull[:2] * travel - other[:2]) < half[:2] + other_half[:2])
+            for centre, half in self._moving_geoms()
+            for other, other_half in boxes
+        )
 
     def _pull_direction(self) -> np.ndarray:
         """Unit world direction the drawer moves when opening."""
@@ -606,6 +685,8 @@ class DrawerSkill(Articulated):
 
     def _pull_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
         travel = abs(self._range_mean("open") - self.qpos()) + 0.02  # a little past the middle of "open"
+        if self.opening is not None:
+            travel = self.opening - abs(self.qpos() - self._range_mean("close")) + 0.005
 
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, approach=-pull, **kw)
@@ -727,6 +808,19 @@ def _pushed(env, goal: Goal) -> bool:
     return min(PickPlaceExpert(env, goal)._spans(goal.obj)) > PUSH_SPAN
 
 
+def _drawer_for(env, goal: Goal) -> DrawerSkill:
+    """The drawer `goal.target` that `goal.obj` goes in, opened: fully (LIBERO's `is_open`), but where the open drawer would
+    stand over the object itself (goal/3: the bowl in front of the top drawer, the drawer 10 cm above its rim,
+    where no rim grasp fits), only as far as the object's span along the pull and DRAWER_MARGIN."""
+    (drawer,) = primitives_for(env, Goal("open", goal.target))  # a DrawerSkill, or UnsupportedTaskError
+    picker = PickPlaceExpert(env, goal)
+    if drawer.over(picker._boxes(goal.obj)):
+        span_x, span_y = picker._spans(goal.obj)
+        pull = np.abs(drawer._pull_direction())
+        drawer.opening = float(pull[0] * span_x + pull[1] * span_y) + DRAWER_MARGIN
+    return drawer
+
+
 def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -> list[Skill]:
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
     something in it), else UnsupportedTaskError naming why. `goals`: all of the task's, so that objects
@@ -736,8 +830,10 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
     if goal.relation in ("on", "in"):
         before: list[Skill] = []
         site = env.object_sites_dict.get(goal.target)
+        drawer = None
         if goal.relation == "in" and site is not None and getattr(site, "joints", None):
-            before = primitives_for(env, Goal("open", goal.target))  # empty plan if it is open already
+            drawer = _drawer_for(env, goal)  # its plan is empty if the drawer is open already
+            before = [drawer]
         elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
             why = "lies under its fixture's roof: putting something in from the side has no primitive"
             raise UnsupportedTaskError(f"{goal.target} {why}")
@@ -745,7 +841,10 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
             return [PushSkill(env, goal)]
         sharing = [g for g in goals if g.relation == "on" and g.target == goal.target] if goal.relation == "on" else []
         slot = sharing.index(goal) if len(sharing) > 1 else 0
-        return [*before, PickPlaceExpert(env, goal, slot=slot, share=max(1, len(sharing)))]
+        picker = PickPlaceExpert(env, goal, slot=slot, share=max(1, len(sharing)))
+        if drawer is not None and drawer.opening is not None:
+            picker.keep_off = drawer
+        return [*before, picker]
     fixture, joint = _joint_of(env, goal.obj)
     kind = env.sim.model._model.jnt_type[env.sim.model.joint_name2id(joint)]
     if goal.relation in ("turnon", "turnoff"):
