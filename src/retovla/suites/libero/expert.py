@@ -435,10 +435,12 @@ class PickPlaceExpert(Skill):
         zeros when there is none."""
         if self.keep_off is None:
             return np.zeros(2)
-        boxes, drawer = self._boxes(self.goal.obj), self.keep_off._moving_geoms()
-        low, high = (np.min([c[:2] - h[:2] for c, h in boxes], axis=0), np.max([c[:2] + h[:2] for c, h in boxes], 0))
-        d_low = np.min([c[:2] - h[:2] for c, h in drawer], axis=0) - 0.01
-        d_high = np.max([c[:2] + h[:2] for c, h in drawer], axis=0) + 0.01
+
+        def footprint(boxes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+            return np.min([c[:2] - h[:2] for c, h in boxes], axis=0), np.max([c[:2] + h[:2] for c, h in boxes], axis=0)
+
+        (low, high), (d_low, d_high) = footprint(self._boxes(self.goal.obj)), footprint(self.keep_off._moving_geoms())
+        d_low, d_high = d_low - 0.01, d_high + 0.01
         if np.any(high <= d_low) or np.any(low >= d_high):
             return np.zeros(2)
         shifts = [np.array([d_low[0] - high[0], 0.0]), np.array([d_high[0] - low[0], 0.0])]
@@ -644,7 +646,7 @@ class DrawerSkill(Articulated):
     sweep the table on the way; an object right in front of the drawer is still in the way).
     Close: the closed fingers side by side along the handle, the hand tipped towards the cabinet, come
     down in front of the handle and push the drawer in until `is_close` holds, then back off.
-    `opening` (m, from closed): pull only this far instead of until `is_open` (see `primitives_for`).
+    `opening` (m, from closed): pull only this far instead of until `is_open` (set by `_drawer_for`).
     """
 
     def __init__(self, env, fixture, joint: str, relation: str, opening: float | None = None) -> None:
@@ -685,7 +687,7 @@ class DrawerSkill(Articulated):
 
     def _pull_plan(self, pull: np.ndarray, handle: np.ndarray, depth: float) -> list[Waypoint]:
         travel = abs(self._range_mean("open") - self.qpos()) + 0.02  # a little past the middle of "open"
-        if self.opening is not None:
+        if self.opening is not None:  # part way (`_drawer_for`), 5 mm past it; the pull stops once `_holds`
             travel = self.opening - abs(self.qpos() - self._range_mean("close")) + 0.005
 
         def wp(position, gripper, **kw) -> Waypoint:
@@ -809,9 +811,9 @@ def _pushed(env, goal: Goal) -> bool:
 
 
 def _drawer_for(env, goal: Goal) -> DrawerSkill:
-    """The drawer `goal.target` that `goal.obj` goes in, opened: fully (LIBERO's `is_open`), but where the open drawer would
-    stand over the object itself (goal/3: the bowl in front of the top drawer, the drawer 10 cm above its rim,
-    where no rim grasp fits), only as far as the object's span along the pull and DRAWER_MARGIN."""
+    """The drawer `goal.target` that `goal.obj` goes in, opened: fully (LIBERO's `is_open`), but where the open
+    drawer would stand over the object itself (goal/3: the bowl in front of the top drawer, the drawer 10 cm above
+    its rim, where no rim grasp fits), only as far as the object's span along the pull and DRAWER_MARGIN."""
     (drawer,) = primitives_for(env, Goal("open", goal.target))  # a DrawerSkill, or UnsupportedTaskError
     picker = PickPlaceExpert(env, goal)
     if drawer.over(picker._boxes(goal.obj)):
