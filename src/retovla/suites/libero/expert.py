@@ -324,26 +324,25 @@ class PickPlaceExpert(Skill):
                 hits += 1
         return hits
 
-    def _meets_drawer(self, point: np.ndarray, finger_angle: float) -> bool:
-        """Whether the hand's footprint at a grasp (0.1 m either side of `point` along the fingers, 0.03 m
-        across, as in `_blocked`) overlaps, in the xy plane, a box of `keep_off` (the drawer) standing more
-        than 4 cm above `point`: a box test, where `_blocked`'s rays missed the 6 mm side wall of goal/3's
-        drawer. Separating axes: the world x and y (the boxes') and the hand's two."""
+    def _drawer_overlap(self, point: np.ndarray, finger_angle: float) -> float:
+        """How deep (m, 0 when clear) the hand's footprint at a grasp (0.1 m either side of `point` along the
+        fingers, 0.03 m across, as in `_blocked`) overlaps, in the xy plane, the deepest box of `keep_off` (the
+        drawer) standing more than 4 cm above `point`: a box test, where `_blocked`'s rays missed the 6 mm side
+        wall of goal/3's drawer. Separating axes (the world x and y, the boxes', and the hand's two); the depth
+        is the smallest overlap over them. Where every grasp meets the drawer, the shallowest is taken."""
         if self.keep_off is None:
-            return False
+            return 0.0
         along = np.array([np.cos(finger_angle), np.sin(finger_angle)])
         across = np.array([-along[1], along[0]])
         axes = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), along, across)
 
-        def overlaps(centre: np.ndarray, half: np.ndarray) -> bool:
+        def depth(centre: np.ndarray, half: np.ndarray) -> float:
             gap = centre[:2] - point[:2]
-            return all(
-                abs(gap @ axis) <= 0.1 * abs(along @ axis) + 0.03 * abs(across @ axis) + np.abs(axis) @ half[:2]
-                for axis in axes
-            )
+            reach = [0.1 * abs(along @ a) + 0.03 * abs(across @ a) + np.abs(a) @ half[:2] for a in axes]
+            return max(0.0, min(float(r - abs(gap @ a)) for r, a in zip(reach, axes, strict=True)))
 
-        boxes = self.keep_off._moving_geoms()
-        return any(centre[2] + half[2] > point[2] + 0.04 and overlaps(centre, half) for centre, half in boxes)
+        boxes = [box for box in self.keep_off._moving_geoms() if box[0][2] + box[1][2] > point[2] + 0.04]
+        return max((depth(*box) for box in boxes), default=0.0)
 
     def _clearance(self, point: np.ndarray) -> float:
         """Horizontal distance from `point` to the nearest object other than the one picked."""
@@ -376,10 +375,10 @@ class PickPlaceExpert(Skill):
             other = np.pi / 2 - narrow
             # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no)
             sides = [(point, narrow)] + ([(point, other)] if max(span_x, span_y) < HAND_OPEN - 0.01 else [])
-            return min(sides, key=lambda c: (self._meets_drawer(*c), self._blocked(*c), c[1] != narrow))
+            return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         return min(
             candidates,
-            key=lambda c: (self._meets_drawer(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
+            key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
         )
 
     def _make_plan(self) -> list[Waypoint]:
