@@ -14,6 +14,7 @@ from retovla.suites.libero.expert import (
     GRIPPER_OPEN,
     STALL_STEPS,
     Goal,
+    PickPlaceExpert,
     Skill,
     TaskExpert,
     UnsupportedTaskError,
@@ -152,6 +153,35 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
     finally:
         env.close()
+
+
+def test_a_grasp_footprint_over_a_thin_drawer_wall_is_found_and_the_shallowest_ranks_first():
+    """PickPlaceExpert._drawer_overlap without a simulator: the hand's footprint (0.1 m either side along the
+    fingers, 0.03 m across) against a 6 mm wall 5 cm off the grasp, which falls between `_blocked`'s rays: the
+    overlap depth along the fingers, none with the fingers turned across it, none for a box no higher than 4 cm
+    above the grasp, and the depth grows as the wall comes nearer."""
+
+    class Drawer:
+        def __init__(self, boxes):
+            self.boxes = boxes
+
+        def _moving_geoms(self):
+            return self.boxes
+
+    def wall(x, top=0.2):
+        return (np.array([x, 0.0, top - 0.03]), np.array([0.003, 0.08, 0.03]))
+
+    pick = object.__new__(PickPlaceExpert)  # only `keep_off` is read
+    point = np.zeros(3)
+    pick.keep_off = Drawer([wall(0.05)])
+    assert pick._drawer_overlap(point, 0.0) == pytest.approx(0.1 + 0.003 - 0.05)  # fingers along x, towards it
+    assert pick._drawer_overlap(point, np.pi / 2) == 0.0  # fingers along y: 0.03 m across, the wall 5 cm off
+    pick.keep_off = Drawer([wall(0.05, top=0.035)])
+    assert pick._drawer_overlap(point, 0.0) == 0.0  # under the palm (5 cm above the fingertips): no obstacle
+    pick.keep_off = Drawer([wall(0.05), wall(0.02)])
+    assert pick._drawer_overlap(point, 0.0) == pytest.approx(0.1 + 0.003 - 0.02)  # the deepest box counts
+    pick.keep_off = None
+    assert pick._drawer_overlap(point, 0.0) == 0.0
 
 
 @pytest.mark.parametrize("suite, task, part_way", [("libero_goal", 3, True), ("libero_10", 3, False)])
