@@ -142,6 +142,9 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         # "open the top drawer and put the bowl inside": the bowl stands in front of the drawer, which opened
         # fully would reach over it; opened part way, the rim grasp that keeps the hand off it
         ("libero_goal", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert"]),
+        # two mugs onto two plates: a mug is wider than the open hand both ways and is held by its wall (with the
+        # narrower side alone, as ef3f9f2 left it, the fingers landed on the second mug's rim)
+        ("libero_10", 4, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):

@@ -373,8 +373,10 @@ class PickPlaceExpert(Skill):
             span_x, span_y = self._spans(self.goal.obj)
             narrow = 0.0 if span_x < span_y else np.pi / 2
             other = np.pi / 2 - narrow
-            # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no)
-            sides = [(point, narrow)] + ([(point, other)] if max(span_x, span_y) < HAND_OPEN - 0.01 else [])
+            # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no), or where it
+            # spans neither: a mug (9.6 x 12.5 cm) is held by its wall, on whichever side is free (10/4)
+            fits = max(span_x, span_y) < HAND_OPEN - 0.01 or min(span_x, span_y) >= HAND_OPEN - 0.01
+            sides = [(point, narrow)] + ([(point, other)] if fits else [])
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         return min(
             candidates,
