@@ -142,8 +142,8 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         # "open the top drawer and put the bowl inside": the bowl stands in front of the drawer, which opened
         # fully would reach over it; opened part way, the rim grasp that keeps the hand off it
         ("libero_goal", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert"]),
-        # two mugs onto two plates: a mug is wider than the open hand both ways and is held by its wall (with the
-        # narrower side alone, as ef3f9f2 left it, the fingers landed on the second mug's rim)
+        # two mugs onto two plates: a mug is wider than the open hand both ways and is held across its wall (at
+        # the body's origin, the fingertips landed on the rim or the handle)
         ("libero_10", 4, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
     ],
 )
@@ -156,6 +156,29 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
     finally:
         env.close()
+
+
+def test_a_mug_is_held_across_its_wall_and_a_moka_pot_is_not():
+    """libero_10/4 seed 6: both mugs are wider than the open hand both ways. At the body's origin (off the cup's
+    axis, towards the handle) the fingertip rays meet the mug itself above the grasp (the rim or the handle)
+    closing along x and along y; the wall grasp's fingers (one in the cup, one outside) meet nothing there. A moka
+    pot (10/2 seed 1), as wide but with its lid knob on the axis, has no wall."""
+    for suite, task, seed, walls in (("libero_10", 4, 6, True), ("libero_10", 2, 1, False)):
+        env = make_env(suite, task, image_size=48, init_states=False, fast_render=True)
+        try:
+            env.reset(seed=seed)
+            picks = [p for p in TaskExpert(env.problem).primitives if type(p) is PickPlaceExpert]
+            for pick in picks:
+                point, angle = pick._grasp()
+                origin = np.array([*pick.position(pick.goal.obj)[:2], point[2]])
+                assert min(pick._spans(pick.goal.obj)) >= 0.07
+                assert bool(pick._wall_grasps(point[2])) == walls, pick.goal.obj
+                if walls:
+                    assert pick._blocked(point, angle, own=True) == 0
+                    assert min(pick._blocked(origin, a, own=True) for a in (0.0, np.pi / 2)) > 0
+                    assert np.linalg.norm(point[:2] - origin[:2]) > 0.02  # on the wall, not at the origin
+        finally:
+            env.close()
 
 
 def test_a_grasp_footprint_over_a_thin_drawer_wall_is_found_and_the_shallowest_ranks_first():

@@ -299,8 +299,9 @@ class PickPlaceExpert(Skill):
             body = model.body_parentid[body]
         return body == root
 
-    def _blocked(self, point: np.ndarray, finger_angle: float) -> int:
-        """How many rays over the hand's footprint at a grasp hit something other than the picked object.
+    def _blocked(self, point: np.ndarray, finger_angle: float, own: bool = False) -> int:
+        """How many rays over the hand's footprint at a grasp hit something other than the picked object
+        (`own`: or the picked object itself, as a mug's handle under the outer finger of a wall grasp).
 
         Rays are cast straight down from 0.3 m above: three across each fingertip pad (fingers 0.04 m
         either side of `point` along `finger_angle`; a hit above `point` + 1 cm blocks), and over the
@@ -320,7 +321,7 @@ class PickPlaceExpert(Skill):
             dist = mujoco.mj_ray(model, data, start, np.array([0, 0, -1.0]), None, 1, -1, geom)
             if dist < 0 or geom[0] < 0:
                 continue
-            if start[2] - dist > point[2] + margin and not self._owned_by(int(geom[0]), self.goal.obj):
+            if start[2] - dist > point[2] + margin and (own or not self._owned_by(int(geom[0]), self.goal.obj)):
                 hits += 1
         return hits
 
@@ -374,14 +375,43 @@ class PickPlaceExpert(Skill):
             narrow = 0.0 if span_x < span_y else np.pi / 2
             other = np.pi / 2 - narrow
             # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no), or where it
-            # spans neither: a mug (9.6 x 12.5 cm) is held by its wall, on whichever side is free (10/4)
+            # spans neither (a moka pot) whichever is free; a hollow one (a mug, 9.6 x 12.5 cm) is held by its wall
             fits = max(span_x, span_y) < HAND_OPEN - 0.01 or min(span_x, span_y) >= HAND_OPEN - 0.01
+            walls = self._wall_grasps(point[2]) if min(span_x, span_y) >= HAND_OPEN - 0.01 else []
+            if walls:
+                point, angle, _ = min(
+                    walls, key=lambda c: (self._drawer_overlap(*c[:2]), self._blocked(*c[:2], own=True), c[2])
+                )
+                return point, angle
             sides = [(point, narrow)] + ([(point, other)] if fits else [])
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         return min(
             candidates,
             key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
         )
+
+    def _wall_grasps(self, z: float) -> list[tuple[np.ndarray, float, float]]:
+        """(grasp point (3,), finger angle, twist from the start pose) on the wall of a hollow object wider
+        than the open hand both ways (a mug): one finger inside, one outside, closing across the wall.
+
+        The rim is the collision boxes reaching within 1 cm of the object's top (not a mug's handle, 1.2 cm
+        lower); it is a wall when none of them lies within 2 cm of their mean (the cup's axis), else (a moka
+        pot's lid knob) there is none, and the list is empty. Each rim box gives a grasp at its xy centre,
+        `z` high, the fingers along the radius. A grasp at the body's origin instead (off the cup's axis,
+        towards the handle) set both fingertips on the 1.2 cm walls (10/4 seeds 6, 8).
+        """
+        boxes = self._boxes(self.goal.obj)
+        top = max(float(c[2] + h[2]) for c, h in boxes)
+        rim = np.array([c[:2] for c, h in boxes if c[2] + h[2] > top - 0.01])
+        axis = rim.mean(axis=0)
+        if np.min(np.linalg.norm(rim - axis, axis=1)) < 0.02:
+            return []
+        grasps = []
+        for xy in rim:
+            angle = float(np.arctan2(*(xy - axis)[::-1]))
+            twist = abs(angle % np.pi - np.pi / 2)  # from the start pose's fingers (along y), mod pi
+            grasps.append((np.array([xy[0], xy[1], z]), angle, twist))
+        return grasps
 
     def _make_plan(self) -> list[Waypoint]:
         grasp, angle = self._grasp()
