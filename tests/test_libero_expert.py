@@ -12,6 +12,7 @@ from retovla.suites.libero.expert import (
     DOWN,
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
+    HAND_OPEN,
     STALL_STEPS,
     Goal,
     PickPlaceExpert,
@@ -168,15 +169,20 @@ def test_a_mug_is_held_across_its_wall_and_a_moka_pot_is_not():
         try:
             env.reset(seed=seed)
             picks = [p for p in TaskExpert(env.problem).primitives if type(p) is PickPlaceExpert]
+            assert len(picks) == (2 if walls else 1)  # two mugs; one moka pot (after the stove)
             for pick in picks:
                 point, angle = pick._grasp()
                 origin = np.array([*pick.position(pick.goal.obj)[:2], point[2]])
-                assert min(pick._spans(pick.goal.obj)) >= 0.07
-                assert bool(pick._wall_grasps(point[2])) == walls, pick.goal.obj
-                if walls:
-                    assert pick._blocked(point, angle, own=True) == 0
-                    assert min(pick._blocked(origin, a, own=True) for a in (0.0, np.pi / 2)) > 0
-                    assert np.linalg.norm(point[:2] - origin[:2]) > 0.02  # on the wall, not at the origin
+                assert min(pick._spans(pick.goal.obj)) >= HAND_OPEN - 0.01
+                grasps = pick._wall_grasps(point[2])
+                assert bool(grasps) == walls, pick.goal.obj
+                if not walls:
+                    assert np.allclose(point[:2], origin[:2])  # held about its body, as before
+                    continue
+                assert pick._blocked(point, angle, own=True) == 0
+                assert min(pick._blocked(origin, a, own=True) for a in (0.0, np.pi / 2)) > 0
+                axis = np.mean([g[0][:2] for g in grasps], axis=0)
+                assert 0.03 < np.linalg.norm(point[:2] - axis) < 0.06  # on the wall, a cup's radius from its axis
         finally:
             env.close()
 

@@ -394,15 +394,15 @@ class PickPlaceExpert(Skill):
         """(grasp point (3,), finger angle, twist from the start pose) on the wall of a hollow object wider
         than the open hand both ways (a mug): one finger inside, one outside, closing across the wall.
 
-        The rim is the collision boxes reaching within 1 cm of the object's top (not a mug's handle, 1.2 cm
-        lower); it is a wall when none of them lies within 2 cm of their mean (the cup's axis), else (a moka
-        pot's lid knob) there is none, and the list is empty. Each rim box gives a grasp at its xy centre,
-        `z` high, the fingers along the radius. A grasp at the body's origin instead (off the cup's axis,
-        towards the handle) set both fingertips on the 1.2 cm walls (10/4 seeds 6, 8).
+        The rim is the collision boxes reaching within 5 mm of the object's top (the mugs' rim boxes all reach
+        it; their handles stop 1.07 and 1.7 cm lower); it is a wall when none of them lies within 2 cm of their
+        mean (the cup's axis), else (a moka pot's lid knob) there is none, and the list is empty. Each rim box
+        gives a grasp at its xy centre, `z` high, the fingers along the radius. A grasp at the body's origin
+        instead (off the cup's axis, towards the handle) set the open fingertips on the rim (10/4 seeds 6, 8).
         """
         boxes = self._boxes(self.goal.obj)
         top = max(float(c[2] + h[2]) for c, h in boxes)
-        rim = np.array([c[:2] for c, h in boxes if c[2] + h[2] > top - 0.01])
+        rim = np.array([c[:2] for c, h in boxes if c[2] + h[2] > top - 0.005])
         axis = rim.mean(axis=0)
         if np.min(np.linalg.norm(rim - axis, axis=1)) < 0.02:
             return []
