@@ -1,5 +1,5 @@
 """The LIBERO expert's goal sequencing and primitives: parsing without a simulator; in the simulator a drawer, a knob,
-a push and a LIBERO-10 two-predicate goal."""
+a plate slid along the table and a LIBERO-10 two-predicate goal."""
 
 from __future__ import annotations
 
@@ -131,8 +131,6 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_10", 2, 1, ["KnobSkill", "PickPlaceExpert"]),
         # a tall object (the wine bottle: its body's origin 13 cm below the grasp) carried without a false regrasp
         ("libero_goal", 2, 0, ["PickPlaceExpert"]),
-        # "push the plate to the front of the stove": wider than the open hand, pushed along the table
-        ("libero_goal", 5, 0, ["PushSkill"]),
         # "put the black bowl in the bottom drawer and close it": open, in, then the drawer pushed shut
         ("libero_10", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert", "DrawerSkill"]),
         # "put both the cream cheese box and the butter in the basket": the way to the box passes a milk carton
@@ -155,6 +153,32 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
         _, _, success, _ = run_expert_episode(env, seed=seed)
         assert success and env.problem._check_success()
         assert [type(p).__name__ for p in TaskExpert(env.problem).primitives] == primitives  # the plan it ran
+    finally:
+        env.close()
+
+
+def test_a_plate_is_slid_along_the_table_by_its_rim_not_carried():
+    """goal/5 "push the plate to the front of the stove", seed 4 (the open-hand push of fcb3589 met the cabinet's
+    top behind the plate and failed): held by the rim that faces the region, the plate reaches it by LIBERO's
+    predicate with its body never more than 1.5 cm above where it stood (a carry lifts it the lift height, 18 cm)."""
+    env = make_env("libero_goal", 5, image_size=48, init_states=False, fast_render=True)
+    try:
+        obs, _ = env.reset(seed=4)
+        expert, problem = TaskExpert(env.problem), env.problem
+        assert [type(p).__name__ for p in expert.primitives] == ["SlideSkill"]
+        plate = problem.obj_body_id["plate_1"]
+        start, highest, success = problem.sim.data.body_xpos[plate].copy(), 0.0, False
+        for _ in range(env._max_episode_steps):
+            eef = obs["robot_state"]["eef"]
+            obs, _, _, _, info = env.step(expert.act(eef["pos"], eef["mat"]))
+            highest = max(highest, float(problem.sim.data.body_xpos[plate][2] - start[2]))
+            if info.get("is_success") or expert.done:
+                success = bool(info.get("is_success"))
+                break
+        assert success and problem._check_success()
+        assert highest < 0.015
+        moved = problem.sim.data.body_xpos[plate][:2] - start[:2]
+        assert np.linalg.norm(moved) > 0.1  # it went there: 23 cm on this seed
     finally:
         env.close()
 

@@ -11,8 +11,8 @@ with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as t
 
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
   first opens it.
-- `PushSkill`: `On a region` for an object wider than the open hand (a plate): pushed along the table
-  by the open fingers against its edge, aimed live at the region's centre.
+- `SlideSkill`: `On a region` of the table for an object wider than the open hand (a plate): held by its
+  rim and slid along the table, aimed live at the region's centre.
 - `DrawerSkill`: `Open` / `Close` of a drawer (a slide joint): the hand, turned horizontal, grasps the
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
@@ -52,7 +52,7 @@ STALL_DISTANCE = 0.002  # metres: a hand that moves less than this over a waypoi
 STALL_STEPS = 10  # a pick-and-place waypoint's `stall_steps`
 DOWN, UP = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
 HAND_OPEN = 0.08  # m: the Panda's fingers fully open; a grasp across a wider span pushes the object away
-PUSH_SPAN = 0.10  # m: an object wider than this both ways is pushed, not grasped
+SLIDE_SPAN = 0.10  # m: an object wider than this both ways goes onto a region of the table slid, not carried
 DRAWER_MARGIN = 0.015  # m: a drawer opened only as far as an object needs is opened its span and this
 DRAWER_LIFT = 0.08  # m: the carry's height above the release into a part-opened drawer (else lift_height)
 
@@ -549,27 +549,19 @@ class PickPlaceExpert(Skill):
         return goal
 
 
-class PushSkill(PickPlaceExpert):
-    """Push `goal.obj` along the table onto a region of it: `On a region` for an object the open hand can not
-    span (a plate). (LIBERO's `On` for a region of the table tests the position only, up to 10 cm above the
-    region: a plate carried there would count while still in the air, and the episode end there.)
+class SlideSkill(PickPlaceExpert):
+    """Slide `goal.obj` along the table onto a region of it, held by its rim: `On` a region of the table for an
+    object the open hand can not span across (a plate). (LIBERO's `On` for a region of the table tests the
+    position only, up to 10 cm above the region: a plate carried there would count while still in the air.)
 
-    The open fingers, side by side across the push, come down behind the object (on the side away from
-    the region), their tips about 1 cm above the table, and push its edge at two points: each step the
-    hand aims `lead` inside the edge, on the line from the object's live centre to the region's centre.
-    When the object slides sideways (a plate pushing the cream cheese before it) so far that the hand is
-    `off_line`, the hand lifts and comes down behind it again, on the new line. The hand is tipped `tip`
-    from pointing down, its fingertips trailing, so the wrist and the arm lean over the object, not behind
-    it (behind a plate that stands by the cabinet, the upright arm's wrist meets the cabinet's top). It
-    stops once the object's centre is within `arrive` of the region's centre, and rises.
+    The hand closes on the rim where it faces the region, the fingers along the radius, one in the dish and
+    one outside, the fingertips at the table; then it moves level at that height, the object's far side on the
+    table, the object (not the hand) aimed at the region's centre, until the object's centre is within
+    `arrive` of it; it opens and rises. On goal/5 the plate's other side stands by the cabinet, whose top the
+    open hand pushing from there met (`PushSkill`, fcb3589 to effffe0: 11 of seeds 0-19).
     """
 
-    finger_gap = 0.04  # half the open fingers' spacing (m)
-    lead = 0.02  # how far inside the object's edge the hand aims while pushing (m): the push's drive
-    arrive = 0.012  # the object's centre this close to the region's centre ends the push (m)
-    tip = np.radians(20.0)  # the hand's tilt from pointing down, the fingertips towards the pusher's back
-    off_line = np.radians(25.0)  # the hand this far off the line behind the object: it lifts and comes back behind
-    max_regrasps = 4  # such new starts at most
+    arrive = 0.012  # the object's centre this close to the region's centre ends the slide (m)
 
     def _direction(self) -> np.ndarray:
         """(2,) horizontal unit vector from the object's centre to the region's centre."""
@@ -584,40 +576,26 @@ class PushSkill(PickPlaceExpert):
         if self._arrived():
             return []
         obj, d = self.position(self.goal.obj), self._direction()
-        _, top, bottom = self._geom_extent(self.goal.obj)
-        radius = max(self._spans(self.goal.obj)) / 2  # the open fingers meet the edge this far behind the centre:
-        self.edge = float(np.sqrt(max(radius**2 - self.finger_gap**2, 0.0))) + 0.01
-        start = np.array([*(obj[:2] - d * (self.edge + 0.02)), bottom + 0.023])  # the tips ~1 cm above the table
-        approach = np.cos(self.tip) * DOWN - np.sin(self.tip) * np.array([*d, 0.0])
-        across = float(np.arctan2(d[0], -d[1]))  # the open fingers side by side across the push
+        radius, top, bottom = self._geom_extent(self.goal.obj)
+        # on the rim facing the region, 4 mm in from its outer boxes' centres; as low as the fingertips reach
+        grasp = np.array([*(obj[:2] + d * (radius - 0.004)), max(top - 0.012, bottom + 0.014)])
+        angle = float(np.arctan2(d[1], d[0]))  # the fingers close along the radius, across the rim
+        self.held_offset = obj - grasp
+        place = np.array([*(self.position(self.goal.target)[:2] - self.held_offset[:2]), grasp[2]])
 
-        def wp(position, **kw) -> Waypoint:
-            position = np.asarray(position, dtype=float)
-            return Waypoint(position, GRIPPER_OPEN, finger_angle=across, approach=approach, level_fingers=True, **kw)
+        def wp(position, gripper, **kw) -> Waypoint:
+            return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
-        rise = [wp(start, tolerance=0.02, max_steps=20, offset=UP * 0.05)] if self.regrasps else []  # off the edge
+        above = grasp + UP * self.approach_height
         return [
-            *rise,
-            wp([*start[:2], top + self.approach_height], tolerance=0.015, max_steps=80),
-            wp(start, tolerance=0.008, max_steps=50),
-            wp(start, tolerance=0.0, max_steps=160, speed=0.3, carry=True, until=self._arrived),
-            wp(start, tolerance=0.02, max_steps=40, offset=UP * 0.10),
+            *self._pass_over(above, wp),
+            wp(above, GRIPPER_OPEN, tolerance=0.015, max_steps=80),
+            wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
+            wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
+            wp(place, GRIPPER_CLOSED, tolerance=0.0, max_steps=160, speed=0.3, carry=True, until=self._arrived),
+            wp(place, GRIPPER_OPEN, tolerance=1.0, hold_steps=8),
+            wp(place, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=UP * 0.10),
         ]
-
-    def _aim(self, wp: Waypoint, eef: np.ndarray) -> np.ndarray | None:
-        """While pushing (`carry`), `lead` inside the edge behind the object's live centre; when the object
-        has slid so far sideways that the hand is `off_line`, a new start behind it (None: re-planned)."""
-        goal = wp.position.copy()
-        if not wp.carry:
-            return goal
-        centre, d = self.position(self.goal.obj)[:2], self._direction()
-        behind = centre - eef[:2]
-        if behind @ d < np.cos(self.off_line) * np.linalg.norm(behind) and self.regrasps < self.max_regrasps:
-            self.regrasps += 1
-            self._restart(self._make_plan())
-            return None
-        goal[:2] = centre - d * (self.edge - self.lead)
-        return goal
 
 
 # --- articulated fixtures ------------------------------------------------------------------------------
@@ -830,15 +808,15 @@ def _under_a_roof(env, region: str) -> bool:
     return body == root
 
 
-def _pushed(env, goal: Goal) -> bool:
+def _slid(env, goal: Goal) -> bool:
     """`On` a region of the table (a site whose parent is no object or fixture: not a stove's cook region)
-    for an object wider than `PUSH_SPAN` both ways (a plate): pushed there along the table, not carried."""
+    for an object wider than `SLIDE_SPAN` both ways (a plate): slid there along the table, not carried."""
     site = env.object_sites_dict.get(goal.target)
     if goal.relation != "on" or site is None or goal.target in env.obj_body_id:
         return False
     if getattr(site, "parent_name", None) in env.obj_body_id:
         return False
-    return min(PickPlaceExpert(env, goal)._spans(goal.obj)) > PUSH_SPAN
+    return min(PickPlaceExpert(env, goal)._spans(goal.obj)) > SLIDE_SPAN
 
 
 def _drawer_for(env, goal: Goal) -> DrawerSkill:
@@ -870,8 +848,8 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
         elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
             why = "lies under its fixture's roof: putting something in from the side has no primitive"
             raise UnsupportedTaskError(f"{goal.target} {why}")
-        if _pushed(env, goal):
-            return [PushSkill(env, goal)]
+        if _slid(env, goal):
+            return [SlideSkill(env, goal)]
         sharing = [g for g in goals if g.relation == "on" and g.target == goal.target] if goal.relation == "on" else []
         slot = sharing.index(goal) if len(sharing) > 1 else 0
         picker = PickPlaceExpert(env, goal, slot=slot, share=max(1, len(sharing)))
