@@ -159,26 +159,33 @@ def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed
 
 def test_a_plate_is_slid_along_the_table_by_its_rim_not_carried():
     """goal/5 "push the plate to the front of the stove", seed 4 (the open-hand push of fcb3589 met the cabinet's
-    top behind the plate and failed): held by the rim that faces the region, the plate reaches it by LIBERO's
-    predicate with its body never more than 1.5 cm above where it stood (a carry lifts it the lift height, 18 cm)."""
+    top behind the plate and failed): the hand closes on the rim that faces the region and the plate moves only
+    while it is held, its body never 1.5 cm above where it stood on this seed (a carry lifts it the lift height,
+    18 cm; seed 0, whose plate caught on the way and slipped out, rose 1.7 cm), and reaches the region by
+    LIBERO's predicate."""
     env = make_env("libero_goal", 5, image_size=48, init_states=False, fast_render=True)
     try:
         obs, _ = env.reset(seed=4)
         expert, problem = TaskExpert(env.problem), env.problem
-        assert [type(p).__name__ for p in expert.primitives] == ["SlideSkill"]
-        plate = problem.obj_body_id["plate_1"]
+        (slide,) = expert.primitives
+        assert type(slide).__name__ == "SlideSkill"
+        plate, towards = problem.obj_body_id["plate_1"], slide._direction()
         start, highest, success = problem.sim.data.body_xpos[plate].copy(), 0.0, False
         for _ in range(env._max_episode_steps):
-            eef = obs["robot_state"]["eef"]
-            obs, _, _, _, info = env.step(expert.act(eef["pos"], eef["mat"]))
-            highest = max(highest, float(problem.sim.data.body_xpos[plate][2] - start[2]))
-            if info.get("is_success") or expert.done:
+            eef, before = obs["robot_state"]["eef"], problem.sim.data.body_xpos[plate].copy()
+            action = expert.act(eef["pos"], eef["mat"])
+            obs, _, terminated, _, info = env.step(action)
+            now = problem.sim.data.body_xpos[plate]
+            highest = max(highest, float(now[2] - start[2]))
+            if np.linalg.norm(now[:2] - before[:2]) > 0.002:  # the plate slides only in the closed hand
+                assert action[6] == GRIPPER_CLOSED
+            if info.get("is_success") or terminated or expert.done:
                 success = bool(info.get("is_success"))
                 break
         assert success and problem._check_success()
+        assert -slide.held_offset[:2] @ towards > 0.035  # on the rim (its boxes 4.8 cm out) on the region's side
         assert highest < 0.015
-        moved = problem.sim.data.body_xpos[plate][:2] - start[:2]
-        assert np.linalg.norm(moved) > 0.1  # it went there: 23 cm on this seed
+        assert np.linalg.norm(problem.sim.data.body_xpos[plate][:2] - start[:2]) > 0.1  # 23 cm on this seed
     finally:
         env.close()
 

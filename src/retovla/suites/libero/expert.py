@@ -32,9 +32,10 @@ target; an object lost on the way is grasped again from where it lies (twice at 
 Grasps: candidates are scored by ray casts over the fingertips' and the hand's footprint (a finger or
 the palm landing on other geometry disqualifies a candidate). A bowl is taken by its rim, on one of
 its four sides (there the wall runs across the fingers), preferring the side farther from other
-objects; any other object at its centre, 3 cm below its top (a flat one 1.4 cm above its bottom, where
-the fingertips reach the table), with the fingers across its narrower side (world x/y span of its
-collision boxes).
+objects; a mug (hollow, wider than the open hand both ways) across its wall, one finger in the cup; any
+other object at its centre, 3 cm below its top (a flat one 1.4 cm above its bottom, where the fingertips
+reach the table), with the fingers across its narrower side (world x/y span of its collision boxes). A
+plate going onto a region of the table is held by its rim and slid there (`SlideSkill`).
 """
 
 from __future__ import annotations
@@ -376,8 +377,9 @@ class PickPlaceExpert(Skill):
             other = np.pi / 2 - narrow
             # the other side only where the open hand spans it (a cream cheese box: 8.1 cm long, no), or where it
             # spans neither (a moka pot) whichever is free; a hollow one (a mug, 9.6 x 12.5 cm) is held by its wall
-            fits = max(span_x, span_y) < HAND_OPEN - 0.01 or min(span_x, span_y) >= HAND_OPEN - 0.01
-            walls = self._wall_grasps(point[2]) if min(span_x, span_y) >= HAND_OPEN - 0.01 else []
+            wide = min(span_x, span_y) >= HAND_OPEN - 0.01  # wider than the open hand both ways
+            fits = max(span_x, span_y) < HAND_OPEN - 0.01 or wide
+            walls = self._wall_grasps(point[2]) if wide else []
             if walls:
                 point, angle, _ = min(
                     walls, key=lambda c: (self._drawer_overlap(*c[:2]), self._blocked(*c[:2], own=True), c[2])
@@ -408,7 +410,8 @@ class PickPlaceExpert(Skill):
             return []
         grasps = []
         for xy in rim:
-            angle = float(np.arctan2(*(xy - axis)[::-1]))
+            dx, dy = xy - axis
+            angle = float(np.arctan2(dy, dx))
             twist = abs(angle % np.pi - np.pi / 2)  # from the start pose's fingers (along y), mod pi
             grasps.append((np.array([xy[0], xy[1], z]), angle, twist))
         return grasps
@@ -557,8 +560,9 @@ class SlideSkill(PickPlaceExpert):
     The hand closes on the rim where it faces the region, the fingers along the radius, one in the dish and
     one outside, the fingertips at the table; then it moves level at that height, the object's far side on the
     table, the object (not the hand) aimed at the region's centre, until the object's centre is within
-    `arrive` of it; it opens and rises. On goal/5 the plate's other side stands by the cabinet, whose top the
-    open hand pushing from there met (`PushSkill`, fcb3589 to effffe0: 11 of seeds 0-19).
+    `arrive` of it; it opens where it stands and rises. An object that slips out (`PickPlaceExpert._aim`) is
+    taken again where it lies, the hand first lifted off it. On goal/5 the plate's other side stands by the
+    cabinet, whose top an open hand pushing from there met (docs/libero.md, "The open-hand push").
     """
 
     arrive = 0.012  # the object's centre this close to the region's centre ends the slide (m)
@@ -569,6 +573,7 @@ class SlideSkill(PickPlaceExpert):
         return towards / max(float(np.linalg.norm(towards)), 1e-6)
 
     def _arrived(self) -> bool:
+        """The object's centre is within `arrive` of the region's, in the xy plane."""
         offset = self.position(self.goal.obj)[:2] - self.position(self.goal.target)[:2]
         return float(np.linalg.norm(offset)) < self.arrive
 
@@ -580,20 +585,22 @@ class SlideSkill(PickPlaceExpert):
         # on the rim facing the region, 4 mm in from its outer boxes' centres; as low as the fingertips reach
         grasp = np.array([*(obj[:2] + d * (radius - 0.004)), max(top - 0.012, bottom + 0.014)])
         angle = float(np.arctan2(d[1], d[0]))  # the fingers close along the radius, across the rim
-        self.held_offset = obj - grasp
+        self.held_offset = obj - grasp  # (`self.spot` stays 0: the region's centre)
         place = np.array([*(self.position(self.goal.target)[:2] - self.held_offset[:2]), grasp[2]])
 
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, finger_angle=angle, **kw)
 
         above = grasp + UP * self.approach_height
+        rise = [wp(grasp, GRIPPER_OPEN, tolerance=0.02, max_steps=20, offset=UP * 0.05)] if self.regrasps else []
         return [
+            *rise,  # off the table beside the object before the hand moves to take it again
             *self._pass_over(above, wp),
             wp(above, GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
             wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
             wp(place, GRIPPER_CLOSED, tolerance=0.0, max_steps=160, speed=0.3, carry=True, until=self._arrived),
-            wp(place, GRIPPER_OPEN, tolerance=1.0, hold_steps=8),
+            wp(place, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),  # opened where it stands
             wp(place, GRIPPER_OPEN, tolerance=0.02, max_steps=40, offset=UP * 0.10),
         ]
 
