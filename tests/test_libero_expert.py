@@ -133,8 +133,9 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         ("libero_goal", 2, 0, ["PickPlaceExpert"]),
         # "put the black bowl in the bottom drawer and close it": open, in, then the drawer pushed shut
         ("libero_10", 3, 0, ["DrawerSkill", "HomeSkill", "PickPlaceExpert", "DrawerSkill"]),
-        # "put both the cream cheese box and the butter in the basket": the way to the box passes a milk carton
-        ("libero_10", 1, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
+        # "put both the cream cheese box and the butter in the basket": a milk carton stands where the palm would
+        # land over the box's centre (the hand stopped on it three times); the grasp is turned and moved along it
+        ("libero_10", 1, 16, ["PickPlaceExpert", "PickPlaceExpert"]),
         # a bowl far from the robot: the stretched arm stalls on the lift and the carry; waiting each waypoint's
         # step limit out ended the episode at LIBERO's 280 steps, one step short of the release
         ("libero_spatial", 6, 5, ["PickPlaceExpert"]),
@@ -216,6 +217,37 @@ def test_a_mug_is_held_across_its_wall_and_a_moka_pot_is_not():
                 assert 0.03 < np.linalg.norm(point[:2] - axis) < 0.06  # on the wall, a cup's radius from its axis
         finally:
             env.close()
+
+
+def test_a_long_flat_box_whose_neighbour_stands_under_the_palm_is_grasped_turned_and_moved_along_it():
+    """libero_10/1 seed 18: the cream cheese box (8.1 x 4.3 cm) is held only across its short side; held at its
+    centre the hand's footprint overlaps the milk carton standing beside it by more than 3 cm, above the palm's
+    underside. The grasp taken is turned at most 30 degrees and moved along the box, the pads still on it, where
+    the footprint meets nothing tall; the butter, with nothing under the palm, keeps the centred grasp."""
+    env = make_env("libero_10", 1, image_size=48, init_states=False, fast_render=True)
+    try:
+        env.reset(seed=18)
+        box, butter = [p for p in TaskExpert(env.problem).primitives if type(p) is PickPlaceExpert]
+        assert (box.goal.obj, butter.goal.obj) == ("cream_cheese_1", "butter_1")
+        for pick in (box, butter):
+            spans = pick._spans(pick.goal.obj)
+            assert min(spans) < HAND_OPEN - 0.01 <= max(spans)  # one grasp side
+        centre = box.position(box.goal.obj)
+        point, angle = box._grasp()
+        narrow = np.pi / 2 if box._spans(box.goal.obj)[0] > box._spans(box.goal.obj)[1] else 0.0
+        assert box._palm_overlap(np.array([*centre[:2], point[2]]), narrow) > 0.03
+        assert box._palm_overlap(point, angle) == 0.0
+        turn = (angle - narrow + np.pi / 2) % np.pi - np.pi / 2
+        assert 0 < abs(turn) <= np.radians(30.0) + 1e-9
+        along_long = np.array([-np.sin(narrow), np.cos(narrow)])
+        short, long = sorted(box._spans(box.goal.obj))
+        pads_reach = abs((point[:2] - centre[:2]) @ along_long) + short / 2 * abs(np.tan(turn))
+        assert pads_reach <= long / 2 - 0.005 + 1e-6
+        b_point, b_angle = butter._grasp()
+        assert np.allclose(b_point[:2], butter.position(butter.goal.obj)[:2])
+        assert butter._palm_overlap(b_point, b_angle) == 0.0
+    finally:
+        env.close()
 
 
 def test_a_grasp_footprint_over_a_thin_drawer_wall_is_found_and_the_shallowest_ranks_first():

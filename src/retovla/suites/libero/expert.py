@@ -34,7 +34,9 @@ the palm landing on other geometry disqualifies a candidate). A bowl is taken by
 its four sides (there the wall runs across the fingers), preferring the side farther from other
 objects; a mug (hollow, wider than the open hand both ways) across its wall, one finger in the cup; any
 other object at its centre, 3 cm below its top (a flat one 1.4 cm above its bottom, where the fingertips
-reach the table), with the fingers across its narrower side (world x/y span of its collision boxes). A
+reach the table), with the fingers across its narrower side (world x/y span of its collision boxes); one
+too long for the open hand the other way (a cream cheese box) whose neighbour stands under the palm there is
+taken turned up to 30 degrees and moved along it, where the palm's footprint meets nothing tall. A
 plate going onto a region of the table is held by its rim and slid there (`SlideSkill`).
 """
 
@@ -139,6 +141,18 @@ def orientation_action(eef_mat: np.ndarray, approach: np.ndarray, fingers: np.nd
     twist = np.arctan2(np.cross(closing, fingers) @ approach, closing @ fingers)
     twist = (twist + np.pi / 2) % np.pi - np.pi / 2
     return TILT_GAIN * tilt + YAW_GAIN * twist * approach, float(twist)
+
+
+def _footprint_depth(point: np.ndarray, finger_angle: float, centre: np.ndarray, half: np.ndarray) -> float:
+    """How deep (m, 0 when apart) the hand's footprint at a grasp (0.1 m either side of `point` along the fingers,
+    0.03 m across) and a box (world centre (3,), world-axis half extents (3,)) overlap in the xy plane: separating
+    axes (the world x and y, the box's, and the hand's two), the smallest overlap over them."""
+    along = np.array([np.cos(finger_angle), np.sin(finger_angle)])
+    across = np.array([-along[1], along[0]])
+    axes = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), along, across)
+    gap = centre[:2] - point[:2]
+    reach = [0.1 * abs(along @ a) + 0.03 * abs(across @ a) + np.abs(a) @ half[:2] for a in axes]
+    return max(0.0, min(float(r - abs(gap @ a)) for r, a in zip(reach, axes, strict=True)))
 
 
 class Skill:
@@ -327,24 +341,21 @@ class PickPlaceExpert(Skill):
         return hits
 
     def _drawer_overlap(self, point: np.ndarray, finger_angle: float) -> float:
-        """How deep (m, 0 when clear) the hand's footprint at a grasp (0.1 m either side of `point` along the
-        fingers, 0.03 m across, as in `_blocked`) overlaps, in the xy plane, the deepest box of `keep_off` (the
-        drawer) standing more than 4 cm above `point`: a box test, where `_blocked`'s rays missed the 6 mm side
-        wall of goal/3's drawer. Separating axes (the world x and y, the boxes', and the hand's two); the depth
-        is the smallest overlap over them. Where every grasp meets the drawer, the shallowest is taken."""
+        """How deep (m, 0 when clear) the hand's footprint at a grasp (`_footprint_depth`) overlaps the deepest box
+        of `keep_off` (the drawer) standing more than 4 cm above `point`: a box test, where `_blocked`'s rays missed
+        the 6 mm side wall of goal/3's drawer. Where every grasp meets the drawer, the shallowest is taken."""
         if self.keep_off is None:
             return 0.0
-        along = np.array([np.cos(finger_angle), np.sin(finger_angle)])
-        across = np.array([-along[1], along[0]])
-        axes = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), along, across)
-
-        def depth(centre: np.ndarray, half: np.ndarray) -> float:
-            gap = centre[:2] - point[:2]
-            reach = [0.1 * abs(along @ a) + 0.03 * abs(across @ a) + np.abs(a) @ half[:2] for a in axes]
-            return max(0.0, min(float(r - abs(gap @ a)) for r, a in zip(reach, axes, strict=True)))
-
         boxes = [box for box in self.keep_off._moving_geoms() if box[0][2] + box[1][2] > point[2] + 0.04]
-        return max((depth(*box) for box in boxes), default=0.0)
+        return max((_footprint_depth(point, finger_angle, *box) for box in boxes), default=0.0)
+
+    def _palm_overlap(self, point: np.ndarray, finger_angle: float) -> float:
+        """How deep (m, 0 when clear) the hand's footprint at a grasp overlaps the deepest collision box of another
+        object standing more than 4 cm above `point`, where the palm's underside would land on it (10/1 seed 16:
+        on the milk carton beside the cream cheese box, 6-9 cm above the grasp)."""
+        boxes = [box for name in self.env.objects_dict if name != self.goal.obj for box in self._boxes(name)]
+        tall = [box for box in boxes if box[0][2] + box[1][2] > point[2] + 0.04]
+        return max((_footprint_depth(point, finger_angle, *box) for box in tall), default=0.0)
 
     def _clearance(self, point: np.ndarray) -> float:
         """Horizontal distance from `point` to the nearest object other than the one picked."""
@@ -386,11 +397,34 @@ class PickPlaceExpert(Skill):
                 )
                 return point, angle
             sides = [(point, narrow)] + ([(point, other)] if fits else [])
+            if not fits and self._palm_overlap(point, narrow) > 0:  # one side, and the palm would land on a neighbour
+                return self._turned_grasp(point, narrow, min(span_x, span_y), max(span_x, span_y))
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         return min(
             candidates,
             key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
         )
+
+    def _turned_grasp(self, point: np.ndarray, narrow: float, short: float, long: float) -> tuple[np.ndarray, float]:
+        """(grasp point (3,), finger angle) across the short side of an object too long for the open hand the other
+        way, turned up to 30 degrees off `narrow` and moved up to 2.5 cm along the long side, wherever the palm
+        overlaps the least (`_palm_overlap`), then with the fewest `_blocked` rays, the least turned and moved.
+
+        A turn of t spans short / cos(t) between the fingers; the pads' centres, short / (2 cos t) either side of
+        the grasp along the fingers, stay 5 mm inside the object's ends.
+        """
+        along_long = np.array([-np.sin(narrow), np.cos(narrow), 0.0])
+        candidates = []
+        for turn in np.radians(np.arange(-30.0, 30.1, 7.5)):
+            reach = long / 2 - 0.005 - short / 2 * abs(np.tan(turn))  # the pads' room along the long side
+            for shift in np.arange(-0.025, 0.0251, 0.005):
+                if abs(shift) <= reach:
+                    candidates.append((point + shift * along_long, narrow + turn, abs(turn), abs(shift)))
+        best = min(
+            candidates,
+            key=lambda c: (self._drawer_overlap(*c[:2]), self._palm_overlap(*c[:2]), self._blocked(*c[:2]), *c[2:]),
+        )
+        return best[0], float(best[1])
 
     def _wall_grasps(self, z: float) -> list[tuple[np.ndarray, float, float]]:
         """(grasp point (3,), finger angle, twist from the start pose) on the wall of a hollow object wider
