@@ -5,7 +5,7 @@ import os
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from conftest import ACTION_DIM, CHUNK, STATE_DIM, camera_key, make_batch, policy_fields
@@ -173,7 +173,8 @@ def _apply(batch: dict, mutation) -> None:
     kind, key, *args = mutation if len(mutation) > 1 else (*mutation, None)
     if kind == "drop":
         batch.pop(key, None)
-    elif kind == "poison" and key in batch and batch[key].is_floating_point():  # NaN/inf exist only in floats
+    elif kind == "poison" and key in batch and batch[key].is_floating_point() and batch[key].numel():
+        # NaN/inf exist only in floats, and only where there is an element (a width of 0 leaves none)
         batch[key] = batch[key].clone().flatten().index_fill(0, torch.tensor([0]), args[0]).view_as(batch[key])
     elif kind == "batch" and key in batch:
         batch[key] = batch[key][:1].expand(args[0], *batch[key].shape[1:]).clone()
@@ -198,6 +199,7 @@ def _apply(batch: dict, mutation) -> None:
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 @given(mutations=st.lists(_mutation(), min_size=1, max_size=3), training=st.booleans())
+@example(mutations=[("width", STATE, 0), ("poison", STATE, float("nan"))], training=False)  # an empty state, poisoned
 def test_random_malformed_batches_fail_only_with_our_error(policy, mutations, training):
     """Any mix of malformations either works or raises BatchError: never an error from inside the model."""
     batch = make_batch(cameras=2, with_action=training)
