@@ -396,9 +396,9 @@ class PickPlaceExpert(Skill):
                     walls, key=lambda c: (self._drawer_overlap(*c[:2]), self._blocked(*c[:2], own=True), c[2])
                 )
                 return point, angle
-            sides = [(point, narrow)] + ([(point, other)] if fits else [])
             if not fits and self._palm_overlap(point, narrow) > 0:  # one side, and the palm would land on a neighbour
                 return self._turned_grasp(point, narrow, min(span_x, span_y), max(span_x, span_y))
+            sides = [(point, narrow)] + ([(point, other)] if fits else [])
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         return min(
             candidates,
