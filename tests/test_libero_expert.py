@@ -232,15 +232,15 @@ def test_a_long_flat_box_whose_neighbour_stands_under_the_palm_is_grasped_turned
         for pick in (box, butter):
             spans = pick._spans(pick.goal.obj)
             assert min(spans) < HAND_OPEN - 0.01 <= max(spans)  # one grasp side
-        centre = box.position(box.goal.obj)
+        centre, (span_x, span_y) = box.position(box.goal.obj), box._spans(box.goal.obj)
         point, angle = box._grasp()
-        narrow = np.pi / 2 if box._spans(box.goal.obj)[0] > box._spans(box.goal.obj)[1] else 0.0
+        narrow = np.pi / 2 if span_x > span_y else 0.0
         assert box._palm_overlap(np.array([*centre[:2], point[2]]), narrow) > 0.03
         assert box._palm_overlap(point, angle) == 0.0
         turn = (angle - narrow + np.pi / 2) % np.pi - np.pi / 2
         assert 0 < abs(turn) <= np.radians(30.0) + 1e-9
         along_long = np.array([-np.sin(narrow), np.cos(narrow)])
-        short, long = sorted(box._spans(box.goal.obj))
+        short, long = sorted((span_x, span_y))
         pads_reach = abs((point[:2] - centre[:2]) @ along_long) + short / 2 * abs(np.tan(turn))
         assert pads_reach <= long / 2 - 0.005 + 1e-6
         b_point, b_angle = butter._grasp()
