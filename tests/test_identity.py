@@ -11,15 +11,18 @@ from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 
 
-@pytest.fixture(params=[1, 2], ids=["1cam", "2cam"])
+@pytest.fixture(
+    params=[(1, False), (2, False), (1, True), (2, True)], ids=["1cam", "2cam", "1cam-vlm-weights", "2cam-vlm-weights"]
+)
 def pair(request, tiny_vlm):
-    cams = request.param
+    """SmolVLA and RetoVLA (K = 0) with the same weights, on both of LeRobot's weight layouts: the VLM built
+    from its config (`load_vlm_weights=False`, as a SmolVLA checkpoint is) or loaded from its folder (True)."""
+    cams, load_vlm_weights = request.param
+    fields = policy_fields(tiny_vlm, cameras=cams, load_vlm_weights=load_vlm_weights)
     torch.manual_seed(0)
-    smol = SmolVLAPolicy(SmolVLAConfig(**policy_fields(tiny_vlm, cameras=cams)))
+    smol = SmolVLAPolicy(SmolVLAConfig(**fields))
     torch.manual_seed(123)  # different init on purpose: the weights come from smol below
-    reto = RetoVLAPolicy(
-        RetoVLAConfig(**policy_fields(tiny_vlm, cameras=cams), num_register_tokens=0, fast_inference=False)
-    )
+    reto = RetoVLAPolicy(RetoVLAConfig(**fields, num_register_tokens=0, fast_inference=False))
     assert list(smol.state_dict()) == list(reto.state_dict())
     reto.load_state_dict(smol.state_dict(), strict=True)
     return smol, reto, cams
@@ -31,14 +34,21 @@ def test_same_state_dict_keys_and_shapes(pair):
     assert reto.register_parameter_names() == []
 
 
-def test_training_loss_and_gradients_bit_identical(pair):
+def _uint8_images(batch: dict) -> dict:
+    """The batch with its images as LeRobot 0.7's training loader sends them (uint8, 0-255)."""
+    return {k: (v * 255).round().to(torch.uint8) if k.startswith("observation.images") else v for k, v in batch.items()}
+
+
+@pytest.mark.parametrize("images", ["float", "uint8"])
+def test_training_loss_and_gradients_bit_identical(pair, images):
     smol, reto, cams = pair
     noise, time = flow_inputs()
     results = []
     for policy in (smol, reto):
         policy.train()
         policy.zero_grad()
-        loss, info = policy.forward(make_batch(cameras=cams), noise=noise.clone(), time=time.clone())
+        batch = make_batch(cameras=cams) if images == "float" else _uint8_images(make_batch(cameras=cams))
+        loss, info = policy.forward(batch, noise=noise.clone(), time=time.clone())
         loss.backward()
         grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
         results.append((loss.detach(), info, grads))
@@ -75,6 +85,8 @@ def test_fast_inference_matches_lerobots_path(pair, k, monkeypatch):
     from lerobot_policy_retovla import fast_inference
 
     smol, _, cams = pair
+    if smol.config.load_vlm_weights:
+        pytest.skip("the bfloat16 layout has its own tolerance: test_dtypes.test_fast_path_on_lerobots_weight_layouts")
     torch.manual_seed(7)
     fields = policy_fields(smol.config.vlm_model_name, cameras=cams)
     policy = RetoVLAPolicy(RetoVLAConfig(**fields, num_register_tokens=k, register_layers="all"))

@@ -56,7 +56,7 @@ def edited(cameras=2, with_action=False, **changes):
         ({"cam1": None}, r"missing camera\(s\) \['observation.images.cam1'\]"),
         ({"cam0": lambda x: x[:, :1]}, "observation.images.cam0: expected 3 channels"),
         ({"cam0": lambda x: x.permute(0, 2, 3, 1)}, "channels last"),
-        ({"cam0": lambda x: (x * 255).to(torch.uint8)}, "use image.float"),
+        ({"cam0": lambda x: (x * 255).long()}, "use image.float"),
         ({"cam0": lambda x: x * 255}, r"expected values in \[0, 1\]"),
         ({"cam0": lambda x: x[0]}, "observation.images.cam0: expected B x 3 x H x W"),
         (
@@ -247,7 +247,7 @@ RAW_MALFORMATIONS = [
     ({"cam1": None}, r"missing camera\(s\) \['observation.images.cam1'\]"),
     ({"cam0": lambda x: x[:1]}, "observation.images.cam0: expected 3 channels"),
     ({"cam0": lambda x: x.permute(1, 2, 0)}, "channels last"),
-    ({"cam0": lambda x: (x * 255).to(torch.uint8)}, "use image.float"),
+    ({"cam0": lambda x: (x * 255).long()}, "use image.float"),
     ({"cam0": lambda x: x * 255}, r"expected values in \[0, 1\]"),
     ({"cam0": lambda x: x[0]}, "observation.images.cam0: expected B x 3 x H x W"),
     ({"cam0": lambda x: x.numpy()}, "expected a torch tensor; got numpy ndarray"),

@@ -1,6 +1,6 @@
 """RetoVLA = LeRobot's SmolVLA + register tokens in the action expert's cross-attention.
 
-Follows LeRobot 0.6.1 (`lerobot.policies.smolvla`). Data flow of one observation:
+Follows LeRobot 0.7 (`lerobot.policies.smolvla`). Data flow of one observation:
 
   images --SigLIP+connector--> P (B x N x D_vlm) --SpatialContextAggregator--> R_scene (B x K x D_vlm)   eq. 1
   R_scene --RegisterInjection--> {layer l: sigmoid(g) K_reg, sigmoid(g) V_reg}  (B x K x H_kv x d_head)
@@ -19,10 +19,11 @@ import itertools
 import logging
 from collections.abc import Callable
 from pathlib import Path
+from typing import Unpack
 
 import torch
 from lerobot.configs import PreTrainedConfig
-from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.pretrained import PreTrainedPolicy, RTCActionSelectKwargs
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching
 from lerobot.policies.smolvla.smolvlm_with_expert import SmolVLMWithExpertModel
@@ -47,7 +48,7 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
     """SmolVLA's VLM + action expert, whose expert cross-attention also sees the register K/V.
 
     Adds behaviour only, no weights: `RetoVLAFlowMatching` re-classes the instance that LeRobot's
-    `VLAFlowMatching.__init__` builds (0.6.1 hard-codes `SmolVLMWithExpertModel` there).
+    `VLAFlowMatching.__init__` builds (LeRobot hard-codes `SmolVLMWithExpertModel` there).
     """
 
     #: {layer index: (sigmoid(g) K_reg, sigmoid(g) V_reg)} for the current observation; set by
@@ -77,7 +78,7 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
         registers = (self.register_kv or {}).get(layer_idx)
         if registers is None and self.attention_recorder is None:
             return super().forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
-        # LeRobot 0.6.1 calls the attention interface twice in a cross-attention layer when it runs
+        # LeRobot calls the attention interface twice in a cross-attention layer when it runs
         # without cache (training: VLM prefix self-attention, then the expert's cross-attention) and
         # once with a filled cache (denoising: the expert only). The expert's call is the last one.
         prefix_too = len(inputs_embeds) == 2 and not kwargs.get("past_key_values")
@@ -124,7 +125,7 @@ class RetoVLMWithExpertModel(SmolVLMWithExpertModel):
         return attend_with_registers
 
     def eager_attention_with_bias(self, attention_mask, batch_size, head_dim, query, keys, values, logit_bias):
-        """LeRobot 0.6.1's `eager_attention_forward` with `logit_bias` (B x Q x L, float32) added to the scaled
+        """LeRobot's `eager_attention_forward` with `logit_bias` (B x Q x L, float32) added to the scaled
         logits before masking: the logit-form gates. Step for step the same ops otherwise (a zero bias
         gives LeRobot's output bit for bit, tested)."""
         heads, kv_heads = self.num_attention_heads, self.num_key_value_heads
@@ -224,7 +225,7 @@ class RetoVLAFlowMatching(VLAFlowMatching):
         return plan.velocity(x_t, timestep)
 
     def _image_positions(self, features: list[Tensor], prefix_len: int) -> Tensor:
-        """L_prefix long: the camera of each image-patch token, -1 elsewhere (LeRobot 0.6.1's layout: per
+        """L_prefix long: the camera of each image-patch token, -1 elsewhere (LeRobot's layout: per
         camera [2 start tokens] + N_img patches + [1 end token] with add_image_special_tokens, then language, state)."""
         index = torch.full((prefix_len,), -1, dtype=torch.long)
         start = 0
@@ -242,7 +243,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
     name = "retovla"
 
     def __init__(self, config: RetoVLAConfig, **kwargs):
-        # LeRobot 0.6.1's SmolVLAPolicy.__init__ with the model class swapped (it hard-codes
+        # LeRobot's SmolVLAPolicy.__init__ with the model class swapped (it hard-codes
         # VLAFlowMatching); the rest of SmolVLAPolicy is inherited unchanged.
         require_package("transformers", extra="smolvla")
         PreTrainedPolicy.__init__(self, config)
@@ -289,11 +290,13 @@ class RetoVLAPolicy(SmolVLAPolicy):
             self.training_rng_state = torch.get_rng_state()
         return noise.to(action.device), time.to(action.device)
 
-    def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+    def _get_action_chunk(
+        self, batch: dict[str, Tensor], *, noise: Tensor | None = None, **kwargs: Unpack[RTCActionSelectKwargs]
+    ) -> Tensor:
         """SmolVLA's chunk prediction (behind select_action and predict_action_chunk), after `check_batch`."""
         batch = check_batch(batch, self.config, vocab_size=self._vocab_size())
         self._warn_slow_bfloat16()
-        return super()._get_action_chunk(batch, noise, **kwargs)
+        return super()._get_action_chunk(batch, noise=noise, **kwargs)
 
     def _warn_slow_bfloat16(self) -> None:
         """Once per policy: bfloat16 weights on a CPU without bfloat16 instructions (cpu_bfloat16.py)."""
@@ -341,18 +344,25 @@ class RetoVLAPolicy(SmolVLAPolicy):
         return [n for n, _ in self.named_parameters() if n.startswith(REGISTER_PREFIXES)]
 
     # ------------------------------------------------------------------ saving and loading
-    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+    def _save_pretrained(self, save_directory: Path) -> None:
         """LeRobot's save, made atomic per file: written into `.partial/`, then moved in with
         os.replace, weights first and config.json last. A kill mid-save leaves either the previous
-        files or a folder without config.json, which refuses to load; never a truncated file."""
+        files or a folder without config.json, which refuses to load; never a truncated file.
+        Under FSDP2 LeRobot's save gathers on every rank and writes on the main one only; so here."""
         import os
         import shutil
 
+        from lerobot.distributed import is_main_process
+
         save_directory = Path(save_directory)
         partial = save_directory / ".partial"
-        shutil.rmtree(partial, ignore_errors=True)
-        partial.mkdir(parents=True)
-        super()._save_pretrained(partial, state_dict)
+        main = is_main_process()
+        if main:
+            shutil.rmtree(partial, ignore_errors=True)
+            partial.mkdir(parents=True)
+        super()._save_pretrained(partial)  # a collective when sharded: every rank calls it
+        if not main:
+            return
         from safetensors.torch import save_file
 
         save_file({"state": self.training_rng_state}, str(partial / TRAINING_RNG_FILE))
@@ -392,16 +402,26 @@ class RetoVLAPolicy(SmolVLAPolicy):
         return policy
 
     @classmethod
-    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+    def _load_checkpoint(cls, model, checkpoint, map_location: str, strict: bool):
+        """LeRobot's checkpoint hook (one `model.safetensors` or its shards), strict but for the register
+        parameters, which may be new (a SmolVLA checkpoint): they are listed in a warning."""
+        from lerobot.policies.pretrained import _missing_keys
         from lerobot.utils.device_utils import resolve_safetensors_device
-        from safetensors.torch import load_model
+        from safetensors.torch import load_file
 
+        model_file = ", ".join(str(f) for f in checkpoint.files)
+        expected = set(model.state_dict())
+        missing, unexpected = set(expected), set()
         try:
-            missing, unexpected = load_model(
-                model, model_file, strict=False, device=resolve_safetensors_device(map_location)
-            )
+            for file in checkpoint.files:  # load_state_dict runs LeRobot's key renames (old SigLIP names)
+                result = model.load_state_dict(
+                    load_file(str(file), device=resolve_safetensors_device(map_location)), strict=False
+                )
+                missing.intersection_update(result.missing_keys)
+                unexpected.update(result.unexpected_keys)
         except Exception as err:  # truncated or corrupted file, shape mismatch
             raise ValueError(f"Could not load policy weights from {model_file}: {err}") from err
+        missing = _missing_keys(model, expected - missing)  # a tied weight filled through its twin is not missing
         new = sorted(k for k in missing if k.startswith(REGISTER_PREFIXES))
         missing = sorted(set(missing) - set(new))
         if missing or unexpected:

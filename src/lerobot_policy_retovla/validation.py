@@ -76,7 +76,7 @@ def _finite(key: str, value: Tensor) -> None:
         raise BatchError(f"{key}: contains {kind} (batch rows {rows[:8]}); every value must be finite.")
 
 
-IMAGE = "B x 3 x H x W float in [0, 1] (or B x T x 3 x H x W)"
+IMAGE = "B x 3 x H x W, float in [0, 1] or uint8 (or B x T x 3 x H x W)"
 
 
 def _check_image(key: str, value: Tensor, expected: tuple[int, int] | None) -> None:
@@ -87,8 +87,14 @@ def _check_image(key: str, value: Tensor, expected: tuple[int, int] | None) -> N
     if channels != 3:
         hint = " (channels last? use image.permute(0, 3, 1, 2))" if value.shape[-1] == 3 else ""
         raise BatchError(f"{key}: expected 3 channels at dim -3 ({what}); got {_describe(value)}{hint}.")
+    if value.dtype == torch.uint8:  # LeRobot 0.7's loader sends uint8; SmolVLA's prepare_images divides by 255
+        _check_size(key, value, expected)
+        return
     if not value.is_floating_point():
-        raise BatchError(f"{key}: expected a float image in [0, 1]; got {_describe(value)} (use image.float() / 255).")
+        raise BatchError(
+            f"{key}: expected a float image in [0, 1] or a uint8 one; got {_describe(value)} "
+            "(use image.float() / 255 or image.to(torch.uint8))."
+        )
     _finite(key, value)
     low, high = value.min().item(), value.max().item()
     if low < -1e-3 or high > 1 + 1e-3:
@@ -96,6 +102,10 @@ def _check_image(key: str, value: Tensor, expected: tuple[int, int] | None) -> N
             f"{key}: expected values in [0, 1]; got [{low:.3g}, {high:.3g}] (0-255 images: divide by 255; "
             "the policy maps [0, 1] to SigLIP's [-1, 1] itself)."
         )
+    _check_size(key, value, expected)
+
+
+def _check_size(key: str, value: Tensor, expected: tuple[int, int] | None) -> None:
     if expected is not None and tuple(value.shape[-2:]) != tuple(expected):
         raise BatchError(
             f"{key}: expected images of {expected[0]} x {expected[1]} (resize_imgs_with_padding is None); "
@@ -227,7 +237,7 @@ def _same_batch_size(sizes: dict[str, int]) -> None:
 # ------------------------------------------------------------------ raw observations and actions
 def check_observation(observation: dict, task, spec: InputSpec) -> None:
     """A raw observation, as a robot or an env loop hands it to the preprocessor: images 3 x H x W or
-    B x 3 x H x W float in [0, 1], the state D or B x D, `task` a string or one per batch row.
+    B x 3 x H x W, float in [0, 1] or uint8, the state D or B x D, `task` a string or one per batch row.
     Raises `BatchError` naming the key; changes nothing (the preprocessor batches and converts)."""
     if not isinstance(observation, dict):
         raise BatchError(f"expected the observation as a dict of tensors; got {_describe(observation)}.")
