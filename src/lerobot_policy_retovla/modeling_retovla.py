@@ -258,8 +258,9 @@ class RetoVLAPolicy(SmolVLAPolicy):
         # run's seed (lerobot-train seeds before it builds the policy) and saved with every checkpoint:
         # LeRobot's resume restores the global RNG, but its DataLoader then draws a seed from it, which
         # would shift every later a_1 and t. With this stream a resumed run is bit-identical to an
-        # uninterrupted one (tested with a real kill -9).
-        self.training_rng_state = torch.Generator().manual_seed(torch.initial_seed()).get_state()
+        # uninterrupted one (tested with a real kill -9). LeRobot seeds every data-parallel rank alike;
+        # the stream adds the rank, so that ranks draw different a_1 and t for their different samples.
+        self.training_rng_state = torch.Generator().manual_seed(torch.initial_seed() + _rank()).get_state()
 
     def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
         """SmolVLA's training forward; with registers, the loss dict also reports sigmoid(g) as
@@ -398,7 +399,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
         if rng_file.is_file():  # where training left its noise stream (see __init__)
             from safetensors.torch import load_file
 
-            policy.training_rng_state = load_file(str(rng_file))["state"]
+            policy.training_rng_state = _rank_stream(load_file(str(rng_file))["state"])
         return policy
 
     @classmethod
@@ -442,6 +443,19 @@ class RetoVLAPolicy(SmolVLAPolicy):
         if self.model.spatial_aggregator is not None:  # the registers are new: train them in full
             targets["modules_to_save"] = [*targets["modules_to_save"], "spatial_aggregator", "register_injection"]
         return targets
+
+
+def _rank() -> int:
+    return torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+
+
+def _rank_stream(state: Tensor) -> Tensor:
+    """The saved noise stream (written by rank 0) for this rank: itself on rank 0 (a resumed single-process
+    run is bit-identical), on a rank r > 0 a stream seeded from it and r, so ranks keep distinct streams."""
+    if _rank() == 0:
+        return state
+    seed = int(torch.randint(2**62, (1,), generator=torch.Generator().set_state(state)))
+    return torch.Generator().manual_seed(seed + _rank()).get_state()
 
 
 def to_retovla_config(config: SmolVLAConfig, **register_fields) -> RetoVLAConfig:
