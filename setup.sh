@@ -10,7 +10,7 @@ find_python() {
   for candidate in "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python3.12; do
     if [ -x "$candidate" ]; then echo "$candidate"; return; fi
   done
-  echo "setup.sh: Python 3.12 not found (LeRobot 0.6.1 needs >= 3.12). Install it or set PYTHON=/path/to/python3.12." >&2
+  echo "setup.sh: Python 3.12 not found (LeRobot 0.7 needs >= 3.12). Install it or set PYTHON=/path/to/python3.12." >&2
   exit 1
 }
 

@@ -20,7 +20,7 @@ REGISTER_LAYER_CHOICES = ("last", "all")
 def cross_attention_layers(
     num_layers: int, num_expert_layers: int, self_attn_every_n_layers: int, attention_mode: str
 ) -> list[int]:
-    """Indices (in the VLM's layer numbering, as LeRobot 0.6.1's `SmolVLMWithExpertModel.forward`
+    """Indices (in the VLM's layer numbering, as LeRobot's (0.6-0.7) `SmolVLMWithExpertModel.forward`
     counts them) of the layers where the action expert cross-attends to the VLM's keys/values."""
     if "cross" not in attention_mode:
         return []

@@ -1,4 +1,4 @@
-"""Fast inference path: the same model, with the work that LeRobot 0.6.1 repeats removed.
+"""Fast inference path: the same model, with the work that LeRobot repeats removed.
 
 A new action chunk is one prefix pass (vision encoder + VLM over images, language, state) and
 `num_steps` flow-matching steps of the action expert against the cached prefix K/V. In LeRobot each

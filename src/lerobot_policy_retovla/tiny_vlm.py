@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-#: Special tokens SmolVLA's `VLAFlowMatching` reads from `processor.tokenizer` (LeRobot 0.6.1).
+#: Special tokens SmolVLA's `VLAFlowMatching` reads from `processor.tokenizer` (LeRobot 0.6-0.7).
 IMAGE_TOKENS = {
     "fake_image_token": "<fake_token_around_image>",
     "image_token": "<image>",

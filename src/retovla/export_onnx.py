@@ -78,7 +78,7 @@ def _rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 
 def _attention(query: Tensor, keys: Tensor, values: Tensor, mask: Tensor, bias: Tensor | None = None) -> Tensor:
-    """LeRobot 0.6.1's eager attention: query B x Q x H x d, keys/values B x L x H_kv x d, mask B x Q x L bool,
+    """LeRobot's (0.6-0.7) eager attention: query B x Q x H x d, keys/values B x L x H_kv x d, mask B x Q x L bool,
     bias (B x Q x L float32, a logit-form register gate) added to the scaled logits -> B x Q x (H d)."""
     batch, length, kv_heads, head_dim = keys.shape
     heads = query.shape[2]

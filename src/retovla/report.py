@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import machine
 from .arms import DEFAULT_GATE, Arm, run_arm
 from .checkpoints import recorded_gates
 from .compare import compare as paired_comparison
@@ -379,7 +380,7 @@ def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float) -> list[st
     """The title, the setup, the machine and phase times, and what trains."""
     return [
         *_setup_lines(s, suite),
-        f"Machine: {platform.machine()}, {platform.system()}, device {s.device}. Time of the phases when they "
+        f"Machine: {machine.describe()}; {platform.system()}, device {s.device}. Time of the phases when they "
         f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min, evaluation "
         f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min "
         f"(total {sum(phase_s.values()) / 60:.1f} min); this invocation took "

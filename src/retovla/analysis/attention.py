@@ -36,7 +36,7 @@ from torch import Tensor
 def attention_weights(
     mask: Tensor, query: Tensor, keys: Tensor, num_heads: int, logit_bias: Tensor | None = None
 ) -> Tensor:
-    """alpha, B x H x Q x L, computed as LeRobot 0.6.1's eager attention does (float32, GQA repeat).
+    """alpha, B x H x Q x L, computed as LeRobot's (0.6-0.7) eager attention does (float32, GQA repeat).
 
     query: B x Q x H x d; keys: B x L x H_kv x d; mask: B x Q x L bool; logit_bias: B x Q x L float (a
     logit-form gate on the register keys) or None.

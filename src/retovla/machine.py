@@ -1,0 +1,51 @@
+"""What a figure was measured on: the CPU, the instruction sets that change float results, the stack.
+
+Floating-point results differ between the CPUs this project runs on (an Intel Xeon with AMX, an AMD EPYC
+with AVX2 only, one with AVX-512 and AVX512-BF16) unless the kernels are pinned, so every report and
+benchmark names them with `describe()`.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+
+#: The /proc/cpuinfo flags that select different float kernels in oneDNN / MKL / ATen.
+ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
+#: The packages whose versions move numbers.
+STACK = ("lerobot", "torch", "transformers")
+
+
+def cpu() -> dict[str, object]:
+    """{"model": the CPU's model name, "cores": usable cores, "flags": those of ISA_FLAGS present}."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and name in ("", platform.machine(), platform.processor()):
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    return {"model": name, "cores": len(os.sched_getaffinity(0)), "flags": [f for f in ISA_FLAGS if f in flags]}
+
+
+def stack() -> dict[str, str]:
+    """{package: version} of STACK (absent packages left out)."""
+    versions = {}
+    for package in STACK:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def describe() -> str:
+    """One line: 'AMD EPYC, 2 cores (avx2, avx512f, avx512_bf16); lerobot 0.7.1, torch 2.14.1, ...'."""
+    c, s = cpu(), stack()
+    flags = ", ".join(c["flags"]) or "none of " + "/".join(ISA_FLAGS)
+    return f"{c['model']}, {c['cores']} cores ({flags}); " + ", ".join(f"{k} {v}" for k, v in s.items())
