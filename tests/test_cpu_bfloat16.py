@@ -1,7 +1,6 @@
 """bfloat16 weights on a CPU without bfloat16 instructions: one warning with the fix, and `--float32`."""
 
 import logging
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -74,17 +73,15 @@ def test_load_checkpoint_float32_casts_every_weight_exactly(tiny_vlm, tmp_path):
 
 def test_serve_float32_casts_the_policies_it_loads(tiny_vlm, tmp_path):
     from retovla.cli import build_parser
-    from retovla.serving import serve
+    from retovla.serving.server import serve
 
     _bfloat16_checkpoint(tiny_vlm, tmp_path)
-    spec = SimpleNamespace(policy_type="retovla", pretrained_name_or_path=str(tmp_path), device="cpu", rename_map={})
     dtypes = {}
     for float32 in (False, True):
-        server, servicer = serve(port=0, float32=float32)
+        server = serve(tmp_path, port=0, max_clients=1, float32=float32)
         try:
-            policy, _, _ = servicer._load(spec, context=None)
+            dtypes[float32] = {p.dtype for p in server.slots[0].worker.runner.policy.parameters()}
         finally:
-            server.stop(0)
-        dtypes[float32] = {p.dtype for p in policy.parameters()}
+            server.stop()
     assert torch.bfloat16 in dtypes[False] and dtypes[True] == {torch.float32}
-    assert build_parser().parse_args(["serve", "--float32"]).float32
+    assert build_parser().parse_args(["serve", str(tmp_path), "--float32"]).float32

@@ -1,16 +1,20 @@
-"""Served inference over LeRobot's async-inference gRPC protocol (issue 8, part 4; safe wire: issue 18)."""
+"""`retovla serve` on LeRobot 0.7's remote inference (issue 8 part 4; safe wire: issue 18; LeRobot 0.7: issue 32)."""
 
+import pickle
 import shutil
-import threading
 import time
+from contextlib import contextmanager
 
-import grpc
+import msgpack
+import numpy as np
 import pytest
 import torch
 
-from conftest import ACTION_DIM, STATE_DIM, policy_fields
+from conftest import ACTION_DIM, CHUNK, STATE_DIM, policy_fields
 from lerobot_policy_retovla import RetoVLAConfig, make_retovla_pre_post_processors
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+
+TOKEN = "f" * 64
 
 
 @pytest.fixture(scope="module")
@@ -29,87 +33,152 @@ def checkpoint(tiny_vlm, tmp_path_factory):
     return path
 
 
-@pytest.fixture
-def server():
-    from retovla.serving import serve
+@contextmanager
+def serving(checkpoint, **options):
+    from retovla.serving.server import serve
 
-    grpc_server, servicer = serve(port=0, max_clients=12)
-    yield servicer
-    grpc_server.stop(0)
-
-
-def test_lerobots_own_server_refuses_plugin_policies(checkpoint):
-    """Why the project serves through its subclass: LeRobot 0.6.1's server has a fixed list of types."""
-    from lerobot.async_inference.constants import SUPPORTED_POLICIES
-
-    assert "retovla" not in SUPPORTED_POLICIES
-
-
-def test_eight_concurrent_clients_get_their_own_replies_and_a_dropped_client_harms_nobody(server, checkpoint):
-    from retovla.serving_load import run_load_test
-
-    result = run_load_test(server.port, checkpoint, clients=8, requests=3, droppers=1, drops=2, max_seconds=240)
-    assert result["errors"] == [] and result["alive_threads"] == 0
-    assert result["answered"] == 24 and result["lost"] == 0 and result["wrong_client"] == 0
-    assert result["abandoned_by_droppers"] == 2
-    assert 0 < result["latency_ms"]["p50"] <= result["latency_ms"]["p95"] <= result["latency_ms"]["p99"]
-    assert len(server.loaded) == 1  # one checkpoint, loaded once for all clients
-    # the server still serves after the droppers left
-    again = run_load_test(server.port, checkpoint, clients=1, requests=2, droppers=0)
-    assert again["answered"] == 2 and again["wrong_client"] == 0
-
-
-def test_handshake_errors_are_per_client(server, checkpoint, tmp_path):
-    from lerobot.async_inference.helpers import RemotePolicyConfig
-    from lerobot.transport import services_pb2, services_pb2_grpc
-
-    from retovla.serving_load import lerobot_features, run_load_test
-    from retovla.serving_wire import encode_policy_setup
-
-    features, _ = lerobot_features(checkpoint)
-    from retovla.serving_load import channel as connect
-
-    with connect(server.port) as channel:
-        stub = services_pb2_grpc.AsyncInferenceStub(channel)
-        with pytest.raises(grpc.RpcError) as err:
-            stub.GetActions(services_pb2.Empty(), timeout=10)
-        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION  # no Ready yet
-        stub.Ready(services_pb2.Empty(), timeout=10)
-        bad = RemotePolicyConfig("retovla", str(tmp_path / "missing"), features, actions_per_chunk=4)
-        with pytest.raises(grpc.RpcError) as err:
-            stub.SendPolicyInstructions(services_pb2.PolicySetup(data=encode_policy_setup(bad)), timeout=60)
-        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "cannot load" in err.value.details()
-    ok = run_load_test(server.port, checkpoint, clients=1, requests=1, droppers=0)
-    assert ok["answered"] == 1
-
-
-def test_client_limit_and_idle_clients_making_room(checkpoint):
-    from lerobot.transport import services_pb2, services_pb2_grpc
-
-    from retovla.serving import serve
-    from retovla.serving_load import channel as connect
-
-    grpc_server, servicer = serve(port=0, max_clients=2, idle_timeout_s=0.5)
-    channels = [connect(servicer.port) for _ in range(3)]
+    server = serve(checkpoint, port=0, **options)
     try:
-        for channel in channels[:2]:
-            services_pb2_grpc.AsyncInferenceStub(channel).Ready(services_pb2.Empty(), timeout=10)
-        with pytest.raises(grpc.RpcError) as err:
-            services_pb2_grpc.AsyncInferenceStub(channels[2]).Ready(services_pb2.Empty(), timeout=10)
-        assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-        time.sleep(0.7)  # both are silent now: a new client takes their room
-        services_pb2_grpc.AsyncInferenceStub(channels[2]).Ready(services_pb2.Empty(), timeout=10)
-        assert len(servicer.clients) == 1
+        yield server
     finally:
-        for channel in channels:
-            channel.close()
-        grpc_server.stop(0)
+        server.stop()
 
 
-# ---- issue 18: no remote code execution, a token, TLS ---------------------------------------------------
+@pytest.fixture(scope="module")
+def guarded(checkpoint):
+    """Two sessions, a token and a small message limit (256 KiB), on loopback."""
+    with serving(checkpoint, max_clients=2, token=TOKEN, max_message_bytes=256 * 1024, idle_timeout_s=1.0) as server:
+        yield server
 
-TOKEN = "f" * 64
-RPC = "/transport.AsyncInference/"
+
+@contextmanager
+def robot(server, token=TOKEN, tls_ca=None, handshake_timeout_s=10.0, endpoint=None):
+    """LeRobot's RemoteClient, connected to `server` and admitted (the token/TLS files as robot-client writes them)."""
+    from lerobot.remote_inference import RemoteClient
+
+    from retovla.serving.load import Link
+    from retovla.serving.security import write_zenoh_security
+
+    security = write_zenoh_security("client", token=token, tls_ca=tls_ca)
+    try:
+        file = None if security is None else str(security.config_file)
+        config = Link(endpoint or server.endpoint).config(file, handshake_timeout_s=handshake_timeout_s)
+        client = RemoteClient.connect(config)
+        try:
+            caps = client.capabilities
+            client.admit(
+                features=caps.features,
+                action_feature=caps.action_feature,
+                semantics="retovla",
+                action_interval=caps.action_interval,
+                mode="chunk",
+            )
+            yield client
+        finally:
+            client.close()
+    finally:
+        if security is not None:
+            security.close()
+
+
+@contextmanager
+def raw_peer(server, token=TOKEN):
+    """A bare Zenoh peer of the server (LeRobot's transport), for sending what no LeRobot client sends."""
+    from lerobot.transport import ZenohConfig, ZenohTransport
+
+    from retovla.serving.security import write_zenoh_security
+
+    security = write_zenoh_security("client", token=token)
+    file = None if security is None else str(security.config_file)
+    transport = ZenohTransport(ZenohConfig(connect_endpoints=[server.endpoint], config_file=file)).open()
+    try:
+        yield transport
+    finally:
+        transport.close()
+        if security is not None:
+            security.close()
+
+
+def infer(client, observation_id="o-0", seed=0):
+    from retovla.serving.load import request
+
+    return client.infer(request(client, observation_id, np.random.default_rng(seed))[0])
+
+
+def refusal_of(reply: bytes) -> dict:
+    from lerobot.remote_inference.codec import decode_message
+    from lerobot.remote_inference.protocol import MessageType
+
+    envelope = decode_message(reply)
+    assert envelope.message_type is MessageType.ERROR
+    return {"code": envelope.body["code"], "message": envelope.body["message"], "request_id": envelope.request_id}
+
+
+# ---- LeRobot's server, and why there are session slots ---------------------------------------------
+
+
+def test_lerobots_own_server_serves_retovla_but_one_robot_at_a_time(checkpoint):
+    """LeRobot 0.7.1's PolicyServer loads the `retovla` plugin itself, and admits one session per deployment."""
+    import threading
+
+    from lerobot.remote_inference import AdmissionDeniedError, PolicyServer, SessionWorker, load_deployment
+    from lerobot.transport import ZenohTransport
+
+    from retovla.serving.security import endpoint, free_port
+    from retovla.serving.server import server_config
+
+    config = server_config(checkpoint, listen=endpoint("127.0.0.1", free_port()))
+    runner, identity = load_deployment(config)
+    worker = SessionWorker(runner, deployment="retovla", artifact_identity=identity, semantics="retovla")
+    server = PolicyServer(worker, ZenohTransport(config.zenoh))
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    plain = type("Plain", (), {"endpoint": config.zenoh.listen_endpoints[0]})
+    try:
+        with robot(plain, token=None) as first:
+            assert infer(first).canonical_actions.shape == (CHUNK, ACTION_DIM)
+            with pytest.raises(AdmissionDeniedError, match="another client owns the deployment"), robot(plain, None):
+                pass
+    finally:
+        server.stop()
+        thread.join(timeout=10)
+
+
+def test_twelve_robots_and_a_dropper_lose_nothing_and_misroute_nothing(checkpoint):
+    from retovla.serving.load import run_load_test
+
+    with serving(checkpoint, max_clients=13, idle_timeout_s=3.0) as server:
+        assert len({id(slot.worker.runner.policy) for slot in server.slots}) == 1  # loaded once, shared
+        assert len({id(slot.worker.runner.preprocessor) for slot in server.slots}) == 13  # per-session state
+        result = run_load_test(server.endpoint, clients=12, requests=3, droppers=1, drops=2, max_seconds=120)
+        assert result["errors"] == [] and result["alive_threads"] == 0
+        assert result["answered"] == 36 and result["lost"] == 0 and result["wrong_client"] == 0
+        assert result["abandoned_by_droppers"] == 2
+        assert result["sessions"] == 12 and result["instances"] == 12  # each robot its own session and slot
+        assert 0 < result["latency_ms"]["p50"] <= result["latency_ms"]["p95"] <= result["latency_ms"]["p99"]
+        deadline = time.monotonic() + 20
+        while server.sessions and time.monotonic() < deadline:  # the dropper's last session: freed when it is gone
+            time.sleep(0.1)
+        assert server.sessions == []
+        again = run_load_test(server.endpoint, clients=2, requests=2, droppers=0)
+        assert again["answered"] == 4 and again["wrong_client"] == 0 and again["errors"] == []
+
+
+def test_a_full_server_refuses_a_robot_clearly_and_admits_it_once_a_session_ends(guarded):
+    from lerobot.remote_inference import AdmissionDeniedError
+
+    with robot(guarded) as first, robot(guarded) as second:
+        assert first.instance_id != second.instance_id and len(guarded.sessions) == 2
+        with pytest.raises(AdmissionDeniedError) as err, robot(guarded):
+            pass
+        assert err.value.diagnostic.startswith("server full: all 2 robot session(s) of deployment 'retovla'")
+        assert "--max-clients 2" in err.value.diagnostic and err.value.details["admission_blocker"] == "server_full"
+        assert infer(first, "first").provenance.observation_id == "first"  # the refusal cost nobody
+    with robot(guarded) as third:
+        assert infer(third, "third").provenance.session_id == third.session_id
+
+
+# ---- refusals: pickles and malformed messages -----------------------------------------------------------
 
 
 class _Probe:
@@ -125,322 +194,202 @@ class _Probe:
         return os.system, (f"touch {shlex.quote(str(self.marker))}",)
 
 
-def _probe(marker) -> bytes:
-    import pickle
-
-    return pickle.dumps(_Probe(marker))
-
-
-def _setup(checkpoint, **changes) -> bytes:
-    from lerobot.async_inference.helpers import RemotePolicyConfig
-
-    from retovla.serving_load import lerobot_features
-    from retovla.serving_wire import encode_policy_setup
-
-    features, _ = lerobot_features(checkpoint)
-    features = {**features, **changes}
-    return encode_policy_setup(RemotePolicyConfig("retovla", str(checkpoint), features, actions_per_chunk=4))
-
-
-def _refused(call, code) -> str:
-    with pytest.raises(grpc.RpcError) as err:
-        call()
-    assert err.value.code() == code, err.value.details()
-    return err.value.details()
-
-
-@pytest.fixture(scope="module")
-def guarded(checkpoint):
-    """A server with a token and a small payload limit (2 MiB), on loopback."""
-    from retovla.serving import serve
-
-    grpc_server, servicer = serve(port=0, max_clients=12, token=TOKEN, max_message_bytes=2 * 1024 * 1024)
-    yield servicer
-    grpc_server.stop(0)
-
-
-def test_the_probe_is_live(tmp_path):
-    """The payload of the tests below does run code when unpickled (so their 'not run' means something)."""
-    import pickle
+def test_a_pickle_sent_to_every_endpoint_runs_nothing_and_is_refused(guarded, tmp_path):
+    from lerobot.remote_inference.protocol import deployment_prefix, instance_prefix, session_prefix
 
     marker = tmp_path / "ran"
-    pickle.loads(_probe(marker))
-    assert marker.exists()
-
-
-def test_a_pickle_sent_to_every_rpc_runs_nothing_and_is_refused(guarded, checkpoint, tmp_path):
-    from lerobot.transport import services_pb2
-
-    from retovla.serving_load import Link, channel, run_load_test
-
-    marker = tmp_path / "ran"
-    probe = _probe(marker)
-    as_field = services_pb2.PolicySetup(data=probe).SerializeToString()  # an Empty carrying the pickle
-    chunks = [services_pb2.Observation(transfer_state=3, data=probe).SerializeToString()]
-
-    def calls(conn):
-        return {
-            "Ready": lambda: conn.unary_unary(RPC + "Ready")(as_field, timeout=10),
-            "SendPolicyInstructions": lambda: conn.unary_unary(RPC + "SendPolicyInstructions")(as_field, timeout=10),
-            "SendObservations": lambda: conn.stream_unary(RPC + "SendObservations")(iter(chunks), timeout=10),
-            "GetActions": lambda: conn.unary_unary(RPC + "GetActions")(as_field, timeout=10),
-        }
-
-    with channel(guarded.port) as conn:  # no token: refused before the payload is looked at
-        for name, call in calls(conn).items():
-            assert "no token" in _refused(call, grpc.StatusCode.UNAUTHENTICATED), name
-    with channel(guarded.port, token=TOKEN) as conn:
-        assert "takes an empty message" in _refused(calls(conn)["Ready"], grpc.StatusCode.INVALID_ARGUMENT)
-        conn.unary_unary(RPC + "Ready")(b"", timeout=10)  # a proper Ready
-        details = _refused(calls(conn)["SendPolicyInstructions"], grpc.StatusCode.INVALID_ARGUMENT)
-        assert details.startswith("PolicySetup.data: this is a pickle") and "retovla robot-client" in details
-        conn.unary_unary(RPC + "SendPolicyInstructions")(
-            services_pb2.PolicySetup(data=_setup(checkpoint)).SerializeToString(), timeout=60
+    probe = pickle.dumps(_Probe(marker))
+    with robot(guarded) as client, raw_peer(guarded) as peer:
+        session = session_prefix("retovla", client.instance_id, client.session_id)
+        for key in (
+            deployment_prefix("retovla") + "/describe",
+            instance_prefix("retovla", client.instance_id) + "/open",
+            session + "/control",
+        ):
+            replies = peer.query(key, probe, 10.0)
+            assert len(replies) == 1, key  # one refusal, however many session slots heard it
+            refused = refusal_of(replies[0])
+            assert refused["code"] == "malformed" and refused["message"].startswith("refused: this is a Python pickle")
+        actions = peer.subscribe(session + "/act", capacity=4)
+        peer.wait_for_subscriber(session + "/obs", 5.0)
+        peer.publish(session + "/obs", probe)
+        refused = refusal_of(actions.get(timeout=10))
+        assert (
+            refused["message"].startswith("refused: this is a Python pickle")
+            and "retovla robot-client" in refused["message"]
         )
-        details = _refused(calls(conn)["SendObservations"], grpc.StatusCode.INVALID_ARGUMENT)
-        assert details.startswith("Observation.data: this is a pickle")
-        assert "takes an empty message" in _refused(calls(conn)["GetActions"], grpc.StatusCode.INVALID_ARGUMENT)
-    assert not marker.exists()
-    ok = run_load_test(Link(guarded.port, token=TOKEN), checkpoint, clients=1, requests=1, droppers=0)
-    assert ok["answered"] == 1 and ok["errors"] == []  # the server goes on serving
+        assert infer(client).canonical_actions.shape == (CHUNK, ACTION_DIM)  # and the session goes on
+    assert not marker.exists() and guarded.refusals >= 4
 
 
-def test_bad_payloads_are_refused_naming_the_field_and_only_for_their_client(guarded, checkpoint):
-    import numpy as np
-    from lerobot.async_inference.helpers import TimedObservation
-    from lerobot.transport import services_pb2, services_pb2_grpc
-    from lerobot.transport.utils import send_bytes_in_chunks
+def test_malformed_messages_are_refused_saying_why_and_only_for_their_sender(guarded):
+    from lerobot.remote_inference import ProtocolError
+    from lerobot.remote_inference.codec import encode_message
+    from lerobot.remote_inference.protocol import Envelope, MessageType, instance_prefix, session_prefix
 
-    from retovla.serving_load import Link, channel, lerobot_features, run_load_test
-    from retovla.serving_wire import encode_observation
+    from retovla.serving.load import request
 
-    features, raw = lerobot_features(checkpoint)
-    state = features["observation.state"]
-    with channel(guarded.port, token=TOKEN) as conn:
-        stub = services_pb2_grpc.AsyncInferenceStub(conn)
-        stub.Ready(services_pb2.Empty(), timeout=10)
-        wide = {**state, "shape": (5,), "names": [*state["names"], "extra.pos"]}
-        details = _refused(
-            lambda: stub.SendPolicyInstructions(
-                services_pb2.PolicySetup(data=_setup(checkpoint, **{"observation.state": wide})), timeout=60
+    with robot(guarded) as client, raw_peer(guarded) as peer:
+        opening = instance_prefix("retovla", client.instance_id) + "/open"
+        (reply,) = peer.query(opening, msgpack.packb([1, 2, 3]), 10.0)
+        assert refusal_of(reply)["message"] == (
+            "refused: malformed message (Expected message envelope map); nothing in it was decoded as code or run"
+        )
+        describe = Envelope(MessageType.DESCRIBE, request_id="d" * 32)
+        (reply,) = peer.query(opening, encode_message(describe), 10.0)
+        assert refusal_of(reply)["message"] == "Wrong control surface"  # LeRobot's own refusal, passed through
+        huge = Envelope(MessageType.OPEN, client.instance_id, request_id="h" * 32, body={"x": bytes(300 * 1024)})
+        (reply,) = peer.query(opening, encode_message(huge), 10.0)
+        refused = refusal_of(reply)
+        assert "over this server's limit of 262144 bytes" in refused["message"] and refused["request_id"] == "h" * 32
+
+        session = session_prefix("retovla", client.instance_id, client.session_id)
+        actions = peer.subscribe(session + "/act", capacity=4)
+        request_id = request(client, "nan", np.random.default_rng(0))[1]
+        record = msgpack.unpackb(
+            encode_message(
+                Envelope(
+                    MessageType.OBSERVATION, client.instance_id, client.session_id, 0, request_id, {"x": np.ones(3)}
+                )
             ),
-            grpc.StatusCode.INVALID_ARGUMENT,
+            raw=False,
         )
-        assert details.startswith("RemotePolicyConfig.lerobot_features['observation.state']: 5 joints")
-        stub.SendPolicyInstructions(services_pb2.PolicySetup(data=_setup(checkpoint)), timeout=60)
+        record["body"]["x"]["data"] = np.array([1, np.nan, 1]).tobytes()  # NaN, which LeRobot's encoder never sends
+        peer.wait_for_subscriber(session + "/obs", 5.0)
+        peer.publish(session + "/obs", msgpack.packb(record, use_bin_type=True))
+        refused = refusal_of(actions.get(timeout=10))
+        assert refused["request_id"] == request_id and "Tensor contains non-finite values" in refused["message"]
 
-        def send(observation):
-            timed = TimedObservation(timestamp=time.time(), timestep=1, observation=observation, must_go=True)
-            chunks = send_bytes_in_chunks(encode_observation(timed), services_pb2.Observation)
-            return _refused(lambda: stub.SendObservations(chunks, timeout=10), grpc.StatusCode.INVALID_ARGUMENT)
+        wrong = request(client, "wide", np.random.default_rng(1))[0]
+        wide = dict(wrong.observation.features, **{"observation.state": np.zeros(STATE_DIM + 1, np.float32)})
+        from dataclasses import replace
 
-        small = {**raw, "cam0": np.zeros((32, 32, 3), np.uint8)}
-        assert send(small).startswith("TimedObservation safetensors['cam0']: shape (32, 32, 3)")
-        missing = {k: v for k, v in raw.items() if k != "joint1.pos"}
-        assert send(missing) == "TimedObservation.scalar_data['joint1.pos']: missing"
-        big = [services_pb2.Observation(transfer_state=2, data=bytes(1024 * 1024)) for _ in range(3)]
-        details = _refused(lambda: stub.SendObservations(iter(big), timeout=10), grpc.StatusCode.INVALID_ARGUMENT)
-        assert details.startswith("Observation.data: stream over the limit")
-        huge = services_pb2.PolicySetup(data=bytes(3 * 1024 * 1024))
-        _refused(lambda: stub.SendPolicyInstructions(huge, timeout=10), grpc.StatusCode.RESOURCE_EXHAUSTED)
-        ok = run_load_test(Link(guarded.port, token=TOKEN), checkpoint, clients=1, requests=1, droppers=0)
-        assert ok["answered"] == 1  # another client, served while this one is refused
-        timed = TimedObservation(timestamp=time.time(), timestep=7, observation=raw, must_go=True)
-        stub.SendObservations(send_bytes_in_chunks(encode_observation(timed), services_pb2.Observation), timeout=10)
-        assert stub.GetActions(services_pb2.Empty(), timeout=60).data  # and this client itself goes on
+        wrong = replace(wrong, observation=replace(wrong.observation, features=wide))
+        with pytest.raises(ProtocolError, match=r"Invalid feature observation\.state"):  # LeRobot's worker says so
+            client.infer(wrong)
+        assert infer(client, "after").provenance.observation_id == "after"  # the sender itself goes on
+
+
+# ---- the token, TLS, loopback -------------------------------------------------------------------------
 
 
 def test_a_wrong_or_missing_token_is_refused(guarded):
-    from lerobot.transport import services_pb2, services_pb2_grpc
-
-    from retovla.serving_load import channel
-
-    for token, words in ((None, "no token"), ("g" * 64, "wrong token"), (TOKEN[:-1], "wrong token")):
-        with channel(guarded.port, token=token) as conn:
-            stub = services_pb2_grpc.AsyncInferenceStub(conn)
-            details = _refused(
-                lambda s=stub: s.Ready(services_pb2.Empty(), timeout=10), grpc.StatusCode.UNAUTHENTICATED
-            )
-            assert words in details and TOKEN not in details
-    with channel(guarded.port, token=TOKEN) as conn:
-        services_pb2_grpc.AsyncInferenceStub(conn).Ready(services_pb2.Empty(), timeout=10)
+    for token in (None, "g" * 64, TOKEN[:-1]):
+        with pytest.raises(ConnectionError, match="Zenoh security configuration"), robot(guarded, token, None, 1.5):
+            pass
+    with robot(guarded) as client:
+        assert client.session_id
 
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificate")
 
 
 @needs_openssl
-def test_tls_server_refuses_plaintext_and_untrusted_clients(tmp_path):
-    from lerobot.transport import services_pb2, services_pb2_grpc
-
-    from retovla.serving import serve
-    from retovla.serving_auth import make_self_signed_certificate
-    from retovla.serving_load import channel
+def test_tls_server_refuses_plaintext_untrusted_and_tokenless_robots(checkpoint, tmp_path):
+    from retovla.serving.security import make_self_signed_certificate
 
     cert, key = make_self_signed_certificate(tmp_path)
     (tmp_path / "other").mkdir()
     other, _ = make_self_signed_certificate(tmp_path / "other")
-    grpc_server, servicer = serve(port=0, token=TOKEN, tls=(cert.read_bytes(), key.read_bytes()))
+    with serving(checkpoint, max_clients=1, token=TOKEN, tls=(cert, key)) as server:
+        assert server.endpoint.startswith("tls/127.0.0.1:")
+        plaintext = server.endpoint.replace("tls/", "tcp/")
+        for endpoint, tls_ca, token in ((plaintext, None, TOKEN), (None, other, TOKEN), (None, cert, None)):
+            with pytest.raises(ConnectionError), robot(server, token, tls_ca, 1.5, endpoint):
+                pass
+        with robot(server, tls_ca=cert) as client:
+            assert infer(client).canonical_actions.shape == (CHUNK, ACTION_DIM)
+
+
+def test_leaving_loopback_needs_a_token(tmp_path):
+    from retovla.serving.server import serve
+
+    with pytest.raises(ValueError, match=r"(?s)reachable from other machines.*--token-file.*secrets\.token_hex\(32\)"):
+        serve(tmp_path / "never-loaded", host="0.0.0.0", port=0)
+
+
+# ---- robot-client, the CLI, the deployment's contract -------------------------------------------------
+
+
+def test_robot_client_gives_lerobots_rollout_the_server_token_and_tls(guarded):
+    import draccus
+    from lerobot.remote_inference import RemoteClient
+    from lerobot.rollout.configs import RolloutConfig
+    from lerobot.scripts import lerobot_rollout  # noqa: F401 - registers LeRobot's robot types
+
+    from retovla.serving.client import rollout_args
+    from retovla.serving.security import write_zenoh_security
+
+    robot_args = ["--robot.type=so100_follower", "--robot.port=/dev/null", "--strategy.type=base", "--task=pick"]
+    security = write_zenoh_security("client", token=TOKEN)
     try:
-        for tls_ca in (None, other.read_bytes()):  # plaintext; TLS trusting another authority
-            with channel(servicer.port, token=TOKEN, tls_ca=tls_ca) as conn:
-                stub = services_pb2_grpc.AsyncInferenceStub(conn)
-                _refused(lambda s=stub: s.Ready(services_pb2.Empty(), timeout=5), grpc.StatusCode.UNAVAILABLE)
-        with channel(servicer.port, token=TOKEN, tls_ca=cert.read_bytes()) as conn:
-            services_pb2_grpc.AsyncInferenceStub(conn).Ready(services_pb2.Empty(), timeout=10)
-        with channel(servicer.port, tls_ca=cert.read_bytes()) as conn:  # TLS is no substitute for the token
-            stub = services_pb2_grpc.AsyncInferenceStub(conn)
-            _refused(lambda: stub.Ready(services_pb2.Empty(), timeout=5), grpc.StatusCode.UNAUTHENTICATED)
+        args = rollout_args(
+            robot_args, server=guarded.endpoint.removeprefix("tcp/"), security_file=security.config_file
+        )
+        config = draccus.parse(RolloutConfig, args=args)  # what lerobot-rollout does with them
+        assert (config.inference.type, config.inference.endpoint) == ("remote", guarded.endpoint)
+        client = RemoteClient.connect(config.inference)  # what lerobot-rollout does first, before the robot
+        try:
+            assert client.descriptor["deployment"] == "retovla" and client.descriptor["ready"]
+        finally:
+            client.close()
     finally:
-        grpc_server.stop(0)
+        security.close()
+    assert rollout_args(["--inference.endpoint=tcp/10.0.0.5:7000", *robot_args])[0] == "--inference.type=remote"
+    for wrong, words in (
+        (["--inference.type=sync"], "remote inference only"),
+        (["--policy.path=x"], "the policy runs on the server"),
+        (["--inference.endpoint=tcp/10.0.0.5:7447"], "TLS needs a tls/HOST:PORT endpoint"),
+    ):
+        with pytest.raises(ValueError, match=words):
+            rollout_args([*wrong, *robot_args], tls=True)
 
 
-def test_leaving_loopback_needs_a_token_and_pickle_stays_on_loopback():
-    from retovla.serving import serve
-
-    with pytest.raises(ValueError, match=r"(?s)--token-file.*secrets\.token_hex\(32\)") as err:
-        serve(host="0.0.0.0", port=0)
-    assert "reachable from other machines" in str(err.value)
-    with pytest.raises(ValueError, match="refused off loopback"):
-        serve(host="0.0.0.0", port=0, token=TOKEN, insecure_pickle=True)
-    with pytest.raises(ValueError, match="refused off loopback"):
-        from retovla.serving_auth import exposure_warnings
-
-        exposure_warnings("192.168.1.20", TOKEN, tls=True, insecure_pickle=True, side="client")
-
-
-def test_insecure_pickle_on_loopback_still_speaks_lerobots_own_protocol(checkpoint):
-    from retovla.serving import serve
-    from retovla.serving_load import Link, run_load_test
-
-    grpc_server, servicer = serve(port=0, insecure_pickle=True)
-    try:
-        assert servicer.codec.insecure
-        ok = run_load_test(Link(servicer.port, wire="pickle"), checkpoint, clients=1, requests=1, droppers=0)
-        assert ok["answered"] == 1 and ok["wrong_client"] == 0
-        # and a safe-format client is told what is going on, not served garbage
-        bad = run_load_test(Link(servicer.port), checkpoint, clients=1, requests=1, droppers=0)
-        assert bad["errors"] == ["handshake: INVALID_ARGUMENT"]
-    finally:
-        grpc_server.stop(0)
-
-
-class _FakeRobot:
-    """What LeRobot's RobotClient uses of a robot: its features, connect/disconnect, observe, act."""
-
-    def __init__(self):
-        self.joints = [f"joint{i}.pos" for i in range(STATE_DIM)]
-        self.observation_features = {j: float for j in self.joints} | {f"cam{i}": (64, 64, 3) for i in range(2)}
-        self.action_features = {f"joint{i}.pos": float for i in range(ACTION_DIM)}
-
-    def connect(self):
-        pass
-
-    def disconnect(self):
-        pass
-
-    def get_observation(self):
-        import numpy as np
-
-        return {j: 0.1 * i for i, j in enumerate(self.joints)} | {
-            f"cam{i}": np.zeros((64, 64, 3), np.uint8) for i in (0, 1)
-        }
-
-    def send_action(self, action):
-        return action
-
-
-def _robot_client(monkeypatch, checkpoint, port, **options):
-    from lerobot.async_inference import robot_client
-    from lerobot.async_inference.configs import RobotClientConfig
-
-    from retovla.serving_client import SafeRobotClient
-
-    monkeypatch.setattr(robot_client, "make_robot_from_config", lambda config: _FakeRobot())
-    config = RobotClientConfig(
-        policy_type="retovla",
-        pretrained_name_or_path=str(checkpoint),
-        robot=None,
-        actions_per_chunk=4,
-        server_address=f"127.0.0.1:{port}",
-    )
-    client = SafeRobotClient(config, **options)
-    client.start_barrier = threading.Barrier(1)  # LeRobot's receiver waits for its control loop otherwise
-    return client
-
-
-@needs_openssl
-def test_robot_client_is_lerobots_with_only_the_wire_replaced(checkpoint, tmp_path, monkeypatch):
-    from lerobot.async_inference.robot_client import RobotClient
-
-    from retovla.serving import serve
-    from retovla.serving_auth import make_self_signed_certificate
-    from retovla.serving_client import WIRE_METHODS, pickling_methods
-
-    cert, key = make_self_signed_certificate(tmp_path)
-    grpc_server, servicer = serve(port=0, token=TOKEN, tls=(cert.read_bytes(), key.read_bytes()), obs_queue_timeout=0.5)
-    client = _robot_client(monkeypatch, checkpoint, servicer.port, token=TOKEN, tls_ca=cert.read_bytes())
-    receiver = threading.Thread(target=client.receive_actions, daemon=True)
-    try:
-        assert pickling_methods(RobotClient) == sorted(WIRE_METHODS)
-        for name in WIRE_METHODS:  # LeRobot's own code objects, with `pickle` meaning the safe wire
-            method = client._wire_methods[name].__func__
-            assert method.__code__ is getattr(RobotClient, name).__code__
-            assert method.__globals__["pickle"] is client.wire
-        assert client.start()
-        receiver.start()
-        client.control_loop_observation(task="pick up the cube")  # LeRobot's: observe, send (must go)
-        deadline = time.monotonic() + 60
-        while not client.actions_available() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        performed = client.control_loop_action()  # LeRobot's: pop an action, send it to the robot
-        assert set(performed) == set(client.robot.action_features)
-        assert all(isinstance(v, float) and v == v for v in performed.values())
-    finally:
-        client.stop()
-        receiver.join(timeout=10)
-        grpc_server.stop(0)
-
-
-def test_robot_client_refuses_a_servers_pickle_and_stops(checkpoint, tmp_path, monkeypatch):
-    from concurrent import futures
-
-    from lerobot.transport import services_pb2, services_pb2_grpc
-
-    marker = tmp_path / "ran"
-
-    class Malicious(services_pb2_grpc.AsyncInferenceServicer):
-        def Ready(self, request, context):  # noqa: N802
-            return services_pb2.Empty()
-
-        def SendPolicyInstructions(self, request, context):  # noqa: N802
-            return services_pb2.Empty()
-
-        def GetActions(self, request, context):  # noqa: N802
-            return services_pb2.Actions(data=_probe(marker))
-
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
-    services_pb2_grpc.add_AsyncInferenceServicer_to_server(Malicious(), server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    client = _robot_client(monkeypatch, checkpoint, port)
-    try:
-        assert client.start()
-        client.receive_actions()  # returns: the refused chunk stopped the client
-        assert not client.running and not client.actions_available() and not marker.exists()
-    finally:
-        client.stop()
-        server.stop(0)
-
-
-def test_cli_refuses_unsafe_exposure_with_the_fix(capsys):
+def test_cli_explains_itself_and_refuses_unsafe_exposure_with_the_fix(checkpoint, capsys):
     from retovla.cli import main
 
     with pytest.raises(SystemExit):
-        main(["serve", "--host", "0.0.0.0", "--port", "0"])
-    assert "secrets.token_hex(32)" in capsys.readouterr().err
-    robot = ["--robot.type=so100_follower", "--robot.port=/dev/null", "--policy_type=retovla"]
-    robot += ["--pretrained_name_or_path=x", "--actions_per_chunk=4", "--server_address=10.0.0.5:8080"]
+        main(["serve", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "LeRobot 0.7's remote inference" in text and "never unpickles" in text
+    assert (
+        "serves one robot at a time" in text
+        and "--max-clients" in text
+        and "basicConstraints=critical,CA:FALSE" in text
+    )
     with pytest.raises(SystemExit):
-        main(["robot-client", "--insecure-pickle", "--", *robot])
-    assert "refused off loopback" in capsys.readouterr().err
+        main(["robot-client", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "lerobot-rollout with --inference.type=remote" in text and "--token-file" in text
+    with pytest.raises(SystemExit):
+        main(["serve", str(checkpoint), "--host", "0.0.0.0", "--port", "0"])
+    assert "secrets.token_hex(32)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["robot-client"])
+    assert "give LeRobot's lerobot-rollout options after --" in capsys.readouterr().err
+
+
+def test_the_deployment_declares_the_checkpoints_features(checkpoint, tmp_path):
+    import json
+
+    from retovla.serving.contract import dataset_names, deployment_features, parse_camera
+
+    features, action = deployment_features(checkpoint, "so100", action_names=tuple(f"m{i}" for i in range(ACTION_DIM)))
+    assert [(f.name, f.shape, f.kind) for f in features] == [
+        ("observation.images.cam0", (64, 64, 3), "rgb"),
+        ("observation.images.cam1", (64, 64, 3), "rgb"),
+        ("observation.state", (STATE_DIM,), "tensor"),
+    ]
+    assert action.shape == (ACTION_DIM,) and action.names == ("m0", "m1", "m2", "m3") and action.semantics == "so100"
+    features, _ = deployment_features(checkpoint, "so100", cameras=dict([parse_camera("cam1=480x640")]))
+    assert features[1].shape == (480, 640, 3)
+    with pytest.raises(ValueError, match=r"no such camera \(it has \['cam0', 'cam1'\]\)"):
+        deployment_features(checkpoint, "so100", cameras={"front": (480, 640)})
+    with pytest.raises(ValueError, match="NAME=HEIGHTxWIDTH"):
+        parse_camera("front=480")
+    assert deployment_features(checkpoint, "so100")[1].names == ()  # no dataset beside it, no names given
+    names = {"observation.state": {"names": ["a", "b"]}, "action": {"names": {"motors": ["x", "y"]}}}
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"features": names}))
+    (tmp_path / "train_config.json").write_text(json.dumps({"dataset": {"root": str(tmp_path / "ds")}}))
+    assert dataset_names(tmp_path) == {"observation.state": ("a", "b"), "action": ("x", "y")}

@@ -1,333 +1,235 @@
-"""The safe wire format of `retovla serve` (issue 18): round trips, and decoders that, fuzzed with truncated,
-oversized, mislabelled, NaN, mistyped, misshapen, extra-key, missing-key and random payloads, only ever
-raise `WireError` naming a field, or return something that conforms to the declared features."""
+"""What `retovla serve` receives (issue 18, on LeRobot 0.7's remote inference: issue 32): LeRobot's MessagePack
+codec never unpickles, and `retovla.serving.screen` answers whatever that codec refuses (pickles, truncated,
+flipped, oversized, mistyped or random bytes) with a refusal that LeRobot's own client decodes, correlated
+to the request when its header is readable; nothing else ever comes out of it."""
 
-import copy
-import json
-import math
-from types import SimpleNamespace
+import pickle
 
+import msgpack
 import numpy as np
 import pytest
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
-from lerobot.configs import FeatureType, PolicyFeature
-from safetensors.torch import save as save_tensors
+from lerobot.remote_inference.codec import RGBImage, decode_message, encode_message
+from lerobot.remote_inference.protocol import Envelope, ErrorCode, MessageType, ProtocolError
+from lerobot.transport import validate_reply
 
-from retovla.serving_wire import (
-    ObservationSchema,
-    WireError,
-    check_setup_against_policy,
-    decode_actions,
-    decode_observation,
-    decode_policy_setup,
-    encode_actions,
-    encode_observation,
-    encode_policy_setup,
-    unpack,
-)
+from retovla.serving.screen import LEROBOT_LIMITS, limits_for, looks_like_pickle, screen
 
-LIMIT = 1024 * 1024
-JOINTS = ("shoulder.pos", "elbow.pos", "gripper.pos")
-CAMERAS = {"front": (6, 8, 3), "wrist": (4, 4, 1)}
-SCHEMA = ObservationSchema(JOINTS, CAMERAS)
-ACTION_DIM = 4
-FEATURES = {
-    "observation.state": {"dtype": "float32", "shape": (3,), "names": list(JOINTS)},
-    **{
-        f"observation.images.{name}": {
-            "dtype": "image",
-            "shape": shape,
-            "names": ["height", "width", "channels"],
-            "info": {"is_depth_map": shape[2] == 1},
-        }
-        for name, shape in CAMERAS.items()
-    },
-}
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+IDS = {"instance_id": "i" * 32, "session_id": "s" * 32, "generation": 0, "request_id": "r" * 32}
 
 
-def a_setup() -> RemotePolicyConfig:
-    return RemotePolicyConfig("retovla", "/ckpt/pretrained_model", copy.deepcopy(FEATURES), 5, "cpu", {})
-
-
-def an_observation(seed: int = 0) -> TimedObservation:
+def an_observation(seed: int = 0) -> Envelope:
+    """An OBSERVATION as LeRobot's RemoteClient sends it (two RGB cameras, a state, the identity keys)."""
     rng = np.random.default_rng(seed)
-    raw = {name: float(rng.normal()) for name in JOINTS}
-    raw |= {name: rng.integers(0, 256, shape, dtype=np.uint8) for name, shape in CAMERAS.items()}
-    raw["task"] = "pick up the cube"
-    return TimedObservation(timestamp=1700000000.25, timestep=12, observation=raw, must_go=True)
-
-
-def a_chunk(n: int = 5) -> list[TimedAction]:
-    rows = torch.randn(n, ACTION_DIM, generator=torch.Generator().manual_seed(0))
-    return [TimedAction(timestamp=10.0 + i / 30, timestep=12 + i, action=row) for i, row in enumerate(rows)]
+    body = {
+        "sequence": 1,
+        "artifact_identity": "sha256:" + "0" * 64,
+        "observation_id": "c0-0",
+        "capture_time": 12.5,
+        "task": "pick up the cube",
+        "task_version": 0,
+        "features": {
+            "observation.state": rng.normal(size=4).astype(np.float32),
+            "observation.images.cam0": RGBImage(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)),
+            "observation.images.cam1": RGBImage(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)),
+        },
+        "delay": 0,
+        "model_continuation": None,
+        "canonical_continuation": None,
+        "cursor": 0,
+    }
+    return Envelope(MessageType.OBSERVATION, **IDS, body=body)
 
 
 ENCODED = {
-    "setup": encode_policy_setup(a_setup()),
-    "observation": encode_observation(an_observation()),
-    "actions": encode_actions(a_chunk()),
+    "observation": encode_message(an_observation()),
+    "open": encode_message(Envelope(MessageType.OPEN, "i" * 32, request_id="o" * 32, body={"mode": "chunk"})),
+    "describe": encode_message(Envelope(MessageType.DESCRIBE, request_id="d" * 32)),
 }
-DECODERS = {
-    "setup": lambda data: decode_policy_setup(data, LIMIT),
-    "observation": lambda data: decode_observation(data, SCHEMA, LIMIT),
-    "actions": lambda data: decode_actions(data, LIMIT, ACTION_DIM),
-}
-KINDS = st.sampled_from(sorted(DECODERS))
+KINDS = st.sampled_from(sorted(ENCODED))
 
 
-def conforms(kind: str, value) -> None:
-    """What a decoder returns holds exactly what was declared, with the declared types."""
-    if kind == "setup":
-        assert isinstance(value, RemotePolicyConfig) and isinstance(value.pretrained_name_or_path, str)
-        assert set(value.lerobot_features) <= set(FEATURES) | {"observation.state"}
-        assert value.actions_per_chunk >= 1 and isinstance(value.rename_map, dict)
-    elif kind == "observation":
-        assert isinstance(value, TimedObservation) and math.isfinite(value.timestamp)
-        raw = value.get_observation()
-        assert set(raw) - {"task"} == set(JOINTS) | set(CAMERAS)
-        assert all(type(raw[j]) is float and math.isfinite(raw[j]) for j in JOINTS)
-        assert all(raw[c].dtype in (np.uint8, torch.uint8) and tuple(raw[c].shape) == CAMERAS[c] for c in CAMERAS)
+class _Probe:
+    """Unpickling this runs `touch <marker>` (what an attacker's payload would do instead)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+        import shlex
+
+        return os.system, (f"touch {shlex.quote(str(self.marker))}",)
+
+
+def same(a: Envelope, b: Envelope) -> bool:
+    """Equal envelopes (arrays compared by value: the codec's encoding is deterministic)."""
+    return encode_message(a) == encode_message(b)
+
+
+def refused(payload: bytes, limits=LEROBOT_LIMITS) -> Envelope:
+    """The refusal `screen` answers `payload` with, decoded by LeRobot's codec (checked to be one)."""
+    screened = screen(payload, limits)
+    assert screened.envelope is None and screened.refusal is not None
+    reply = decode_message(screened.refusal)
+    assert reply.message_type is MessageType.ERROR and reply.body["message"] == screened.reason
+    assert ErrorCode(reply.body["code"]) in (ErrorCode.MALFORMED, ErrorCode.PROTOCOL)
+    assert "nothing in it was decoded as code or run" in screened.reason
+    return reply
+
+
+def screened_or_refused(payload: bytes) -> None:
+    """Whatever comes in: a LeRobot envelope to hand on, or a decodable refusal; never an exception."""
+    screened = screen(payload)
+    if screened.envelope is not None:
+        assert screened.refusal is None and isinstance(screened.envelope, Envelope)
+        assert same(screened.envelope, decode_message(payload))  # exactly what LeRobot's server will decode
     else:
-        assert value and all(isinstance(a, TimedAction) and a.get_action().shape == (ACTION_DIM,) for a in value)
-        assert all(bool(torch.isfinite(a.get_action()).all()) for a in value)
+        refused(payload)
 
 
-def decode_or_refuse(kind: str, data: bytes):
-    """The decoder's result (checked to conform), or None when it refused with a WireError."""
-    try:
-        value = DECODERS[kind](data)
-    except WireError as err:
-        assert err.field and str(err).startswith(err.field + ": ")
-        return None
-    conforms(kind, value)
-    return value
+# ---- pickles --------------------------------------------------------------------------------------
 
 
-def raw_pack(meta, tensors=None) -> bytes:
-    """Like the encoder, minus its strictness: NaN and anything else JSON can spell get through."""
-    text = json.dumps(meta).encode()
-    return len(text).to_bytes(4, "big") + text + (save_tensors(tensors) if tensors else b"")
+def test_the_probe_is_live(tmp_path):
+    """The payload of the tests below does run code when unpickled (so their 'not run' means something)."""
+    marker = tmp_path / "ran"
+    pickle.loads(pickle.dumps(_Probe(marker)))
+    assert marker.exists()
 
 
-def refusal(kind: str, data: bytes) -> str:
-    with pytest.raises(WireError) as err:
-        DECODERS[kind](data)
-    return str(err.value)
-
-
-# ---- round trips and named refusals ---------------------------------------------------------------
-
-
-def test_round_trips_keep_every_value():
-    spec = decode_policy_setup(ENCODED["setup"])
-    assert spec.lerobot_features["observation.images.wrist"]["shape"] == (4, 4, 1)
-    assert spec.lerobot_features["observation.state"]["names"] == list(JOINTS) and spec.actions_per_chunk == 5
-    sent, got = an_observation(), decode_observation(ENCODED["observation"], SCHEMA)
-    assert (got.timestamp, got.timestep, got.must_go) == (sent.timestamp, sent.timestep, True)
-    for key, value in sent.get_observation().items():
-        received = got.get_observation()[key]
-        assert np.array_equal(received, value) if isinstance(value, np.ndarray) else received == value
-    chunk = decode_actions(ENCODED["actions"], action_dim=ACTION_DIM)
-    assert [a.timestep for a in chunk] == [a.timestep for a in a_chunk()]
-    assert all(torch.equal(a.action, b.action) for a, b in zip(chunk, a_chunk(), strict=True))
-
-
-def test_refusals_name_the_field():
-    meta, tensors = unpack(ENCODED["observation"], "x", LIMIT)
-    scalars = meta["scalar_data"]
-    nan_state = {**meta, "scalar_data": {**scalars, "elbow.pos": float("nan")}}
-    assert refusal("observation", raw_pack(nan_state, tensors)).startswith("Observation.data JSON: not valid JSON")
-    big = {**meta, "scalar_data": {**scalars, "elbow.pos": 10**400}}
-    refused = refusal("observation", raw_pack(big, tensors))
-    assert refused.startswith("TimedObservation.scalar_data['elbow.pos']: 1000") and refused.endswith("is not finite")
-    extra = {**meta, "scalar_data": {**scalars, "wrist.torque": 1.0}}
-    assert refusal("observation", raw_pack(extra, tensors)).startswith("TimedObservation.scalar_data['wrist.torque']")
-    missing = {**meta, "scalar_data": {k: v for k, v in scalars.items() if k != "gripper.pos"}}
-    assert refusal("observation", raw_pack(missing, tensors)) == "TimedObservation.scalar_data['gripper.pos']: missing"
-    as_float = {**tensors, "front": tensors["front"].float()}
-    assert refusal("observation", raw_pack(meta, as_float)).startswith(
-        "TimedObservation safetensors['front']: dtype torch.float32"
-    )
-    no_wrist = {k: v for k, v in tensors.items() if k != "wrist"}
+@pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
+def test_lerobots_codec_never_unpickles_and_the_refusal_says_pickle(protocol, tmp_path):
+    marker = tmp_path / "ran"
+    payload = pickle.dumps(_Probe(marker), protocol=protocol)
+    with pytest.raises(ProtocolError) as err:
+        decode_message(payload)
+    assert err.value.code is ErrorCode.MALFORMED
+    reply = refused(payload)
     assert (
-        refusal("observation", raw_pack(meta, no_wrist))
-        == "TimedObservation safetensors['wrist']: missing camera frame"
+        reply.body["message"].startswith("refused: this is a Python pickle")
+        and "retovla robot-client" in reply.body["message"]
     )
-    assert refusal("observation", raw_pack({**meta, "exec": "x"}, tensors)).startswith("TimedObservation.exec")
-    assert refusal("observation", ENCODED["actions"]).startswith(
-        "Observation.data JSON.type: expected 'TimedObservation'"
+    assert reply.request_id == "" and not marker.exists()  # no header to correlate with; nothing ran
+    assert looks_like_pickle(payload)
+
+
+def test_envelopes_are_never_taken_for_pickles():
+    for payload in ENCODED.values():
+        assert not looks_like_pickle(payload)
+        assert screen(payload).envelope is not None
+
+
+def test_msgpack_extension_types_are_refused():
+    """Extension types are MessagePack's one way to carry an application object: LeRobot's codec refuses them."""
+    payload = msgpack.packb({"version": 1, "x": msgpack.ExtType(1, b"\x80\x05code")}, use_bin_type=True)
+    assert refused(payload).body["message"].startswith("refused: malformed message (Malformed MessagePack")
+
+
+# ---- correlated refusals ------------------------------------------------------------------------------
+
+
+def test_a_refusal_is_correlated_when_the_header_decodes_and_lerobots_client_raises_it():
+    sent = an_observation()
+    record = msgpack.unpackb(ENCODED["observation"], raw=False)
+    state = record["body"]["features"]["observation.state"]
+    state["data"] = np.array([0, np.nan, 0, 0], np.float32).tobytes()  # a NaN LeRobot's encoder would refuse
+    reply = refused(msgpack.packb(record, use_bin_type=True))
+    assert (reply.instance_id, reply.session_id, reply.request_id) == (
+        sent.instance_id,
+        sent.session_id,
+        sent.request_id,
     )
+    with pytest.raises(ProtocolError) as err:
+        validate_reply(reply, sent, MessageType.ACTION)  # what LeRobot's RemoteClient does with a reply
+    assert err.value.code is ErrorCode.MALFORMED and "non-finite" in str(err.value)
 
-    meta, tensors = unpack(ENCODED["actions"], "x", LIMIT)
-    poisoned = {**tensors, "action_2": torch.tensor([0.0, float("nan"), 0.0, 0.0])}
-    assert refusal("actions", raw_pack(meta, poisoned)) == "TimedActions safetensors['action_2']: holds NaN or infinity"
-    narrow = {**tensors, "action_0": torch.zeros(3)}
-    assert "3 values; expected 4" in refusal("actions", raw_pack(meta, narrow))
-    ints = {**tensors, "action_1": torch.zeros(4, dtype=torch.int64)}
-    assert refusal("actions", raw_pack(meta, ints)).startswith(
-        "TimedActions safetensors['action_1']: dtype torch.int64"
+
+def test_oversized_messages_are_refused_naming_the_limit():
+    limits = limits_for(4096)
+    big = Envelope(
+        MessageType.OBSERVATION, **IDS, body={"features": {"cam": RGBImage(np.zeros((64, 64, 3), np.uint8))}}
     )
-
-    meta, _ = unpack(ENCODED["setup"], "x", LIMIT)
-    bad_device = {**meta, "device": "cuda; rm -rf /"}
-    assert refusal("setup", raw_pack(bad_device)).startswith("RemotePolicyConfig.device")
-    odd = {**meta, "lerobot_features": {**meta["lerobot_features"], "observation.environment_state": {}}}
-    assert refusal("setup", raw_pack(odd)).startswith(
-        "RemotePolicyConfig.lerobot_features['observation.environment_state']: not read"
-    )
+    reply = refused(encode_message(big), limits)
+    assert "over this server's limit of 4096 bytes (retovla serve --max-message-mb)" in reply.body["message"]
+    assert reply.request_id == "r" * 32  # its header was readable within LeRobot's own limit
+    with pytest.raises(ValueError, match="LeRobot's own 33554432"):
+        limits_for(64 * 1024 * 1024)
 
 
-def test_pickles_oversize_and_deep_json_are_refused_before_parsing():
-    import pickle
-
-    assert "this is a pickle" in refusal("setup", pickle.dumps(a_setup()))
-    assert "this is a pickle" in refusal("observation", pickle.dumps(an_observation()))
-    assert "this is a pickle" in refusal("actions", pickle.dumps(a_chunk()))
-    data = ENCODED["observation"]
-    with pytest.raises(WireError, match=r"over the limit of \d+ \(--max-message-mb"):
-        decode_observation(data, SCHEMA, max_bytes=len(data) - 1)
-    deep = ("[" * 100_000 + "]" * 100_000).encode()
-    assert "not valid JSON" in refusal("setup", len(deep).to_bytes(4, "big") + deep)
-
-
-def test_the_encoder_refuses_what_json_cannot_carry():
-    obs = an_observation()
-    obs.observation["elbow.pos"] = float("nan")
-    with pytest.raises(ValueError):
-        encode_observation(obs)
-    obs.observation["elbow.pos"] = object()
-    with pytest.raises(TypeError, match=r"observation\['elbow.pos'\]"):
-        encode_observation(obs)
-
-
-def test_setup_checked_against_the_policy():
-    policy = SimpleNamespace(
-        robot_state_feature=PolicyFeature(FeatureType.STATE, (3,)),
-        image_features={
-            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-            "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (1, 64, 64)),
-            "observation.images.empty_camera_0": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-        },
-    )
-    check_setup_against_policy(decode_policy_setup(ENCODED["setup"]), policy)  # sizes may differ: LeRobot resizes
-
-    def refused(**features) -> str:
-        spec = a_setup()
-        spec.lerobot_features = {k: v for k, v in {**spec.lerobot_features, **features}.items() if v is not None}
-        with pytest.raises(WireError) as err:
-            check_setup_against_policy(decode_policy_setup(encode_policy_setup(spec)), policy)
-        return str(err.value)
-
-    wide = {"dtype": "float32", "shape": (4,), "names": [*JOINTS, "wrist.pos"]}
-    assert "4 joints; the 'retovla' policy reads (3,)" in refused(**{"observation.state": wide})
-    side = {"dtype": "image", "shape": (8, 8, 3), "names": None}
-    assert "the policy has no such camera" in refused(**{"observation.images.side": side})
-    assert "missing: the policy reads this camera" in refused(**{"observation.images.wrist": None})
-    rgb_wrist = {"dtype": "image", "shape": (4, 4, 3), "names": None}
-    assert "3 channels; the policy reads 1" in refused(**{"observation.images.wrist": rgb_wrist})
+def test_well_formed_envelopes_of_wrong_content_pass_to_lerobots_checks():
+    """The screen judges the codec only: LeRobot's worker refuses wrong features itself (and says so)."""
+    wrong = Envelope(MessageType.OBSERVATION, **IDS, body={"features": {"observation.state": np.zeros(9, np.float32)}})
+    assert same(screen(encode_message(wrong)).envelope, wrong)
 
 
 # ---- fuzzing --------------------------------------------------------------------------------------
 
 
 @FUZZ
-@given(kind=KINDS, data=st.binary(max_size=600))
-def test_random_bytes_are_refused(kind, data):
-    assert decode_or_refuse(kind, data) is None
-    framed = len(data).to_bytes(4, "big") + data  # past the length check
-    assert decode_or_refuse(kind, framed) is None
+@given(data=st.binary(max_size=600))
+def test_random_bytes_are_refused_or_decoded(data):
+    screened_or_refused(data)
 
 
 @FUZZ
 @given(kind=KINDS, cut=st.floats(0, 1, exclude_max=True))
 def test_truncated_messages_are_refused(kind, cut):
     data = ENCODED[kind]
-    assert decode_or_refuse(kind, data[: int(cut * len(data))]) is None
-
-
-@FUZZ
-@given(kind=KINDS, length=st.integers(0, 2**32 - 1))
-def test_wrong_json_lengths_are_refused(kind, length):
-    data = ENCODED[kind]
-    if length != int.from_bytes(data[:4], "big"):
-        assert decode_or_refuse(kind, length.to_bytes(4, "big") + data[4:]) is None
+    refused(data[: int(cut * len(data))])
 
 
 @FUZZ
 @given(kind=KINDS, flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)), min_size=1))
-def test_flipped_bytes_are_refused_or_still_conform(kind, flips):
+def test_flipped_bytes_are_refused_or_still_decode(kind, flips):
     data = bytearray(ENCODED[kind])
     for where, mask in flips:
         data[int(where * len(data))] ^= mask
-    decode_or_refuse(kind, bytes(data))
+    screened_or_refused(bytes(data))
 
 
-JSON_VALUES = st.recursive(
+VALUES = st.recursive(
     st.none()
     | st.booleans()
-    | st.integers(-(10**30), 10**30)
+    | st.integers(-(2**70), 2**70)
     | st.floats(allow_nan=True, allow_infinity=True)
     | st.text(max_size=12)
-    | st.sampled_from(list(JOINTS) + list(CAMERAS) + ["task", "action_0", "TimedActions", "image", "float32"]),
+    | st.binary(max_size=16)
+    | st.sampled_from(["tensor", "rgb", "__lerobot_type__", "float32", "observation", "little", [8, 8, 3]]),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=12), inner, max_size=4),
     max_leaves=12,
 )
 
 
-def json_paths(value, path=()):
-    """Every place in a JSON tree: the root's children, theirs, and so on."""
+def paths(value, path=()):
+    """Every place in a decoded MessagePack tree."""
     children = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
     for key, child in children:
         yield (*path, key)
-        yield from json_paths(child, (*path, key))
+        yield from paths(child, (*path, key))
 
 
 @FUZZ
 @given(kind=KINDS, data=st.data())
-def test_any_json_field_replaced_removed_or_added_is_refused_or_still_conforms(kind, data):
-    meta, tensors = unpack(ENCODED[kind], "x", LIMIT)
-    paths = list(json_paths(meta))
-    path = data.draw(st.sampled_from(paths))
-    parent = meta
+def test_any_field_replaced_removed_or_added_is_refused_or_still_decodes(kind, data):
+    record = msgpack.unpackb(ENCODED[kind], raw=False)
+    path = data.draw(st.sampled_from(list(paths(record))))
+    parent = record
     for key in path[:-1]:
         parent = parent[key]
     action = data.draw(st.sampled_from(["replace", "remove", "add"]))
     if action == "replace":
-        parent[path[-1]] = data.draw(JSON_VALUES)
+        parent[path[-1]] = data.draw(VALUES)
     elif action == "remove":
         del parent[path[-1]]
     elif isinstance(parent, dict):
-        parent[data.draw(st.text(max_size=12))] = data.draw(JSON_VALUES)
+        parent[data.draw(st.text(max_size=12))] = data.draw(VALUES)
     else:
-        parent.append(data.draw(JSON_VALUES))
-    decode_or_refuse(kind, raw_pack(meta, tensors))
-
-
-DTYPES = [torch.uint8, torch.int8, torch.int64, torch.bool, torch.float16, torch.bfloat16, torch.float32, torch.float64]
-TENSORS = st.builds(
-    lambda dtype, shape, fill: torch.full(shape, fill, dtype=torch.float64).to(dtype),
-    st.sampled_from(DTYPES),
-    st.lists(st.integers(0, 9), max_size=3).map(tuple),
-    st.sampled_from([0.0, 1.0, 255.0, float("nan"), float("inf")]),
-)
-
-
-@FUZZ
-@given(kind=st.sampled_from(["observation", "actions", "setup"]), data=st.data())
-def test_any_tensor_replaced_removed_or_added_is_refused_or_still_conforms(kind, data):
-    meta, tensors = unpack(ENCODED[kind], "x", LIMIT)
-    name = data.draw(st.sampled_from([*sorted(tensors), "front", "action_0", "action_9", "__metadata__x", "task"]))
-    removed = data.draw(st.booleans()) and name in tensors
-    if removed:
-        del tensors[name]
-    else:
-        tensors[name] = data.draw(TENSORS)
-    value = decode_or_refuse(kind, raw_pack(meta, tensors))
-    if removed:
-        assert value is None
-    elif value is not None and kind == "observation":
-        assert tensors[name].dtype == torch.uint8 and tuple(tensors[name].shape) == CAMERAS[name]
+        parent.append(data.draw(VALUES))
+    try:
+        payload = msgpack.packb(record, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError):  # not even MessagePack can spell it
+        return
+    screened_or_refused(payload)

@@ -552,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_check_data(sub)
     _add_records(sub)
 
-    from .serving_cli import add_serving_parsers  # serve, robot-client
+    from .serving.cli import add_serving_parsers  # serve, robot-client
 
     add_serving_parsers(sub)
 
