@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import secrets
 import statistics
 import subprocess
@@ -29,6 +28,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from retovla import machine
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -139,7 +140,7 @@ def load_test(args: argparse.Namespace) -> dict:
     result["link"] = "token" + (" + TLS" * args.tls)
     result["checkpoint"] = str(args.checkpoint or "random tiny RetoVLA, 2 cameras 64 px")
     result["camera_px"] = args.camera or "the policy's"
-    result["sessions"] = args.max_clients or args.clients + args.droppers
+    result["server_slots"] = args.max_clients or args.clients + args.droppers  # "sessions": the robots' own
     return result
 
 
@@ -149,7 +150,8 @@ def load_table(result: dict) -> str:
         return f"nothing answered: {result['errors'][:3]}\n"
     return (
         f"Machine: {result['machine']}; checkpoint: {result['checkpoint']}; link: {result['link']}; "
-        f"camera frames sent: {result['camera_px']} px; server sessions: {result['sessions']}.\n\n"
+        f"camera frames sent: {result['camera_px']} px; server slots: {result['server_slots']}, distinct "
+        f"robot sessions served: {result['sessions']}.\n\n"
         "| robots | requests | answered | lost | wrong client | abandoned (droppers) | admissions refused | p50 ms "
         "| p95 ms | p99 ms | chunks/s | server alive after |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
         f"| {result['clients']} | {result['sent']} | {result['answered']} | {result['lost']} | "
@@ -217,7 +219,7 @@ def serialisation_table(result: dict) -> str:
 def main() -> None:
     args = parse_args()
     result = serialisation_cost(args.reps) if args.serialisation else load_test(args)
-    result["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    result["machine"] = machine.describe()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

@@ -336,6 +336,8 @@ def test_robot_client_gives_lerobots_rollout_the_server_token_and_tls(guarded):
     finally:
         security.close()
     assert rollout_args(["--inference.endpoint=tcp/10.0.0.5:7000", *robot_args])[0] == "--inference.type=remote"
+    spaced = rollout_args(["--inference.endpoint", "tcp/10.0.0.5:7000", *robot_args])  # draccus takes both forms
+    assert [a for a in spaced if a.startswith("--inference.endpoint")] == ["--inference.endpoint"]
     for wrong, words in (
         (["--inference.type=sync"], "remote inference only"),
         (["--policy.path=x"], "the policy runs on the server"),

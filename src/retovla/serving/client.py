@@ -20,8 +20,17 @@ ZENOH_FILE = "--inference.zenoh_config_path"
 
 
 def _given(args: list[str]) -> dict[str, str]:
-    """{--option: value} of `--option=value` arguments."""
-    return dict(a.split("=", 1) for a in args if a.startswith("--") and "=" in a)
+    """{--option: value} of `--option=value` and `--option value` arguments (draccus takes both)."""
+    given = {}
+    for i, arg in enumerate(args):
+        if not arg.startswith("--"):
+            continue
+        if "=" in arg:
+            key, value = arg.split("=", 1)
+        else:
+            key, value = arg, args[i + 1] if i + 1 < len(args) and not args[i + 1].startswith("--") else ""
+        given[key] = value
+    return given
 
 
 def rollout_args(
