@@ -106,3 +106,42 @@ def test_a_dataset_that_does_not_fit_the_checkpoint_is_refused_before_training(
     config = RetoVLAConfig.from_pretrained(tmp_path / "fits")
     config.pretrained_path = tmp_path / "fits"
     assert isinstance(make_policy(config, ds_meta=meta), RetoVLAPolicy)
+
+
+def test_two_process_data_parallel_training_on_cpu(toy_dataset, tiny_vlm, tmp_path):
+    """`retovla run --gpus N`'s launch (torchrun, LeRobot 0.7's) with 2 CPU processes over gloo: both ranks train
+    on their shard (LeRobot reports 2 dp workers, 2 x 4 samples a step), rank 0 saves a checkpoint that acts.
+    What it shows: the multi-process path of RetoVLA (DDP wrap, the per-rank noise stream, the rank-0 save)
+    works; not the speed or numerics of a GPU run."""
+    from retovla.training import launcher
+
+    policy = train_policy(tiny_vlm, num_register_tokens=2)
+    args = lerobot_train_command(toy_dataset, tmp_path / "out", policy, steps=3, batch_size=4, log_freq=1)
+    ckpt = run_lerobot_train(launcher(2) + args[1:], log_file=tmp_path / "train.log")
+    log = (tmp_path / "train.log").read_text()
+    assert "Effective batch size: 4 x 2 dp workers" in log and "step:3 smpl:24" in log, log[-2000:]
+    assert not list(ckpt.parent.glob("**/.partial"))  # the atomic save finished on rank 0
+    policy = RetoVLAPolicy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    frame = LeRobotDataset("local/retovla_toy", root=toy_dataset)[0]
+    obs = {key: value for key, value in frame.items() if key.startswith("observation.")}
+    action = post(policy.select_action(pre({**obs, "task": frame["task"]})))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+
+
+def test_each_data_parallel_rank_draws_its_own_noise_stream(tiny_vlm, monkeypatch):
+    """LeRobot seeds every rank alike; the policy's noise stream adds the rank, at build and after a resume."""
+    from conftest import policy_fields
+    from lerobot_policy_retovla import RetoVLAConfig
+    from lerobot_policy_retovla import modeling_retovla as mr
+
+    torch.manual_seed(7)
+    rank0 = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm))).training_rng_state
+    monkeypatch.setattr(mr, "_rank", lambda: 1)
+    torch.manual_seed(7)
+    rank1 = RetoVLAPolicy(RetoVLAConfig(**policy_fields(tiny_vlm))).training_rng_state
+    assert not torch.equal(rank0, rank1)
+    resumed = mr._rank_stream(rank0)  # rank 1 resuming from rank 0's saved stream
+    assert not torch.equal(resumed, rank0) and torch.equal(resumed, mr._rank_stream(rank0))
+    monkeypatch.setattr(mr, "_rank", lambda: 0)
+    assert torch.equal(mr._rank_stream(rank0), rank0)  # rank 0 (and a single process) resumes exactly

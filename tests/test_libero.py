@@ -141,11 +141,20 @@ def test_dataset_round_trips_in_lerobot_libero_layout(libero_dataset):
 
 
 def test_recorded_frame_is_what_lerobot_eval_feeds_the_policy():
-    """policy_frame == preprocess_observation + LiberoProcessorStep: rotated upright, 8-D state."""
+    """policy_frame == LeRobot's LIBERO observation mapping (`canonical_observation`, what lerobot-eval's
+    `LocalVectorEnv` returns): rotated upright, 8-D state (to float32 rounding: the recorder's mapping is
+    LeRobot's `LiberoProcessorStep`, in torch)."""
+    from retovla.suites.libero.lerobot_env import canonical_observation
+
     env = make_env("libero_spatial", 0, image_size=SMALL, init_states=True)
     obs, _ = env.reset(seed=0)
     frame = policy_frame(obs)
     env.close()
+    fed = canonical_observation(obs)
+    assert set(fed) == set(frame)
+    for key in IMAGE_KEYS:
+        np.testing.assert_array_equal(frame[key], fed[key])
+    np.testing.assert_allclose(frame["observation.state"], fed["observation.state"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(frame["observation.images.image"], obs["pixels"]["image"][::-1, ::-1])
     np.testing.assert_array_equal(frame["observation.images.image2"], obs["pixels"]["image2"][::-1, ::-1])
     state = frame["observation.state"]
@@ -243,23 +252,21 @@ def test_two_envs_in_one_process_each_render_their_own_scene():
 
 
 def test_batched_evaluation_uses_each_init_state_once_and_labels_it(tiny_vlm, monkeypatch):
-    """`--batch-size 2`: the envs start from init states 0..3 once each (LeRobot's stride, no auto-reset
-    using one up), and every record names the init state its episode really started from (issue 14)."""
+    """`--batch-size 2`: the envs start from init states 0..3 once each (the reset seed's, in LeRobot's vector
+    env, which never auto-resets), and every record names the init state its episode really started from."""
     from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.envs.libero import LiberoEnv
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+    from lerobot.sim.integrations.libero import LiberoEnv
 
     from conftest import policy_fields
     from lerobot_policy_retovla import RetoVLAConfig, make_retovla_pre_post_processors
     from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
     from retovla.suites import EvalRun, get_suite
 
-    started = []  # (env, init state) of every genuine new rollout, read off LeRobot's own counter
+    started = []  # (env, init state) of every reset, read off LeRobot's own counter
     original = LiberoEnv.reset
 
     def spy(self, seed=None, **kwargs):
-        if (kwargs.get("options") or {}).get(NEW_ROLLOUT_OPTION):
-            started.append((id(self), self.init_state_id))
+        started.append((id(self), self.init_state_id))
         return original(self, seed=seed, **kwargs)
 
     monkeypatch.setattr(LiberoEnv, "reset", spy)
@@ -275,5 +282,5 @@ def test_batched_evaluation_uses_each_init_state_once_and_labels_it(tiny_vlm, mo
     policy = RetoVLAPolicy(config).eval()
     suite = get_suite("libero:libero_spatial", {"fast_render": True}, "0")
     results = suite.evaluate(policy, pre, post, EvalRun(4, episode_length=3, image_size=SMALL, batch_size=2))
-    assert sorted(state for _, state in started) == [0, 1, 2, 3]
+    assert sorted(state for _, state in started) == [0, 1, 2, 3] and len({env for env, _ in started}) == 2
     assert [r["start"] for r in results["episodes"]] == [0, 1, 2, 3]

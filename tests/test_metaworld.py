@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
-from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
 from conftest import IMG, MW_TASK, train_policy
 from retovla.evaluation import identity_processors, load_checkpoint

@@ -369,10 +369,12 @@ def test_env_type_features_are_the_datasets():
     config = SimEnvConfig(task="pick_place", image_size=SIZE)
     assert env_to_policy_features(config) == dataset_to_policy_features(dataset_features(("top", "side"), SIZE))
     assert set(env_to_policy_features(SimEnvConfig())) >= {f"observation.images.{c}" for c in ("top", "side", "wrist")}
-    envs = config.create_envs(n_envs=1)
+    from lerobot.envs import make_env
+
+    envs = make_env(config, n_envs=1)  # LeRobot 0.7's LocalVectorEnv: observations under LeRobot's keys
     try:
         obs, _ = envs["pick_place"][0].reset(seed=[EVAL_SEED_BASE])
-        assert obs["pixels"]["top"].shape == (1, SIZE, SIZE, 3)
+        assert obs["observation.images.top"].shape == (1, SIZE, SIZE, 3)
     finally:
         envs["pick_place"][0].close()
 

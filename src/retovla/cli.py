@@ -283,7 +283,12 @@ def _add_run(sub) -> None:
         "(default: scalar only)",
     )
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
-    p.add_argument("--gpus", type=int, default=None, help="> 1: multi-GPU training through accelerate launch")
+    p.add_argument(
+        "--gpus",
+        type=int,
+        default=None,
+        help="> 1: data-parallel training over N processes, one per GPU (torchrun, LeRobot 0.7's launch)",
+    )
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_run)
 

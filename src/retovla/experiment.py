@@ -62,7 +62,7 @@ class ExperimentSettings:
     gates: tuple[str, ...] | None = None
     register_layers: str = "last"
     device: str = "cpu"
-    gpus: int = 1  # > 1: multi-GPU through accelerate launch
+    gpus: int = 1  # > 1: data parallel over that many processes (torchrun, LeRobot 0.7's launch)
     num_workers: int = 0
     policy_extra: dict = field(default_factory=dict)
 
@@ -244,7 +244,7 @@ def train(
         log_freq=log_freq,
         num_workers=s.num_workers,
     )
-    entry = launcher(s.gpus) + args[1:3]  # [python | accelerate launch ...] -m lerobot.scripts.lerobot_train
+    entry = launcher(s.gpus) + args[1:3]  # [python | torchrun ...] -m lerobot.scripts.lerobot_train
     args = entry + args[3:]
     done = run / "done.json"
     if done.is_file() and not fresh:

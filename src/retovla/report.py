@@ -318,7 +318,7 @@ place); where the paper is silent the cell says so and names the source of what 
 {recipe}
 
 This project's own job on a GPU: `retovla run --preset stats --device cuda` (add `--gpus N` for
-accelerate's multi-GPU launch).
+data-parallel training through torchrun, LeRobot 0.7's launch).
 """
 )
 

@@ -62,7 +62,9 @@ def lerobot_train_command(
         f"--save_freq={save_freq or steps}",
         f"--log_freq={log_freq}",
         f"--num_workers={num_workers}",
-        "--wandb.enable=false",
+        # LeRobot 0.7 tracks runs with Trackio (on by default, synced to a Hub Space): off, so nothing is
+        # logged online and nothing needs a network; the log file has every logged step
+        "--trackio.enable=false",
     ]
     args += [f"--policy.{k}={_cli_value(v)}" for k, v in policy.items()]
     args += [f"--{k}={_cli_value(v)}" for k, v in (extra or {}).items()]
@@ -74,9 +76,11 @@ LOG_LINE = r" step:\S+ smpl:"
 
 
 def launcher(gpus: int = 1) -> list[str]:
-    """How lerobot-train is started: this Python, or accelerate's multi-GPU launch for `gpus` > 1."""
+    """How lerobot-train is started: this Python, or for `gpus` > 1 LeRobot 0.7's distributed launch, torchrun
+    (`lerobot.distributed`: one process per GPU, data parallel; `--parallelism.*` for FSDP2/HSDP). With
+    `--policy.device=cpu` the same launch runs that many CPU processes over gloo."""
     if gpus > 1:
-        return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={gpus}"]
+        return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}"]
     return [sys.executable]
 
 

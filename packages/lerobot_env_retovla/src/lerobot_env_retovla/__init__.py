@@ -1,8 +1,9 @@
-"""LeRobot env plugin of this project: `--env.type=retovla_metaworld | retovla_libero | retovla_toy`.
+"""LeRobot env plugin of this project: `--env.type=retovla_metaworld | retovla_libero | retovla_toy | retovla_sim`.
 
-LeRobot 0.6.1's `lerobot-eval`, `lerobot-train` (and its other scripts) import this package at
+LeRobot 0.7's `lerobot-eval`, `lerobot-train` (and its other scripts) import this package at
 start-up, before the command line is parsed, because its distribution name starts with
-`lerobot_env_`; importing it registers the suites' `EnvConfig` subclasses and does nothing else.
+`lerobot_env_`; importing it registers the suites' `EnvConfig` subclasses and their simulator
+integrations (`lerobot.sim.integrations.retovla_<suite>`) and does nothing else.
 Why a distribution of its own, and what each type builds: `retovla.suites.lerobot_envs`.
 """
 

@@ -104,8 +104,6 @@ class LiberoSuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task, from init states start, start + 1, ..."""
-        from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
-
         from .evaluation import check_init_states, rollout_batch, vector_env
 
         fixed = run.split == "test"  # validation: random placement seeds, never the benchmark's init states
@@ -115,8 +113,7 @@ class LiberoSuite(Suite):
         key = (task_id, batch.count, *self._horizon(policy, run), fixed)
         fast = self.options.fast_render
         vec = self._envs.get(key, lambda: vector_env(self.selection, task_id, batch.count, key[2], fast, key[3], fixed))
-        processors = LiberoEnvConfig(task=self.selection).get_env_processors()
-        done = rollout_batch(policy, preprocessor, postprocessor, vec, batch.start, processors)
+        done = rollout_batch(policy, preprocessor, postprocessor, vec, batch.start)
         return [episode(batch.task, state, won, task_id=task_id) for state, won in done]
 
     def protocol(self, policy, run: EvalRun) -> dict:

@@ -1,4 +1,4 @@
-"""LIBERO on LeRobot's own env (`lerobot.envs.libero.LiberoEnv`), offline, with optional fast rendering.
+"""LIBERO on LeRobot's own env (`lerobot.sim.integrations.libero.LiberoEnv`), offline, with optional fast rendering.
 
 Protocol (the paper's benchmark, made explicit):
 - Suites: libero_spatial, libero_object, libero_goal, libero_10 (10 tasks each).
@@ -8,8 +8,9 @@ Protocol (the paper's benchmark, made explicit):
 - Training demos recorded here never use those init states: they start from LIBERO's own random
   placement (`init_states=False`, `env.reset(seed=TRAIN_SEED_BASE + i)`), so the benchmark's init
   states stay held out.
-- Images: LIBERO renders them rotated 180 degrees; LeRobot's `LiberoProcessorStep` rights them at
-  evaluation, and the recorder rights them before writing, as in LeRobot's LIBERO datasets.
+- Images: LIBERO renders them rotated 180 degrees; LeRobot's LIBERO integration rights them at
+  evaluation (`canonical_observation`, which also builds the 8-D state), and the recorder rights them
+  before writing, as in LeRobot's LIBERO datasets.
 
 `fast_render` (off by default, so hub-trained checkpoints see LIBERO's standard images) turns off
 multisampling and reflections: about 2.4x faster on this CPU (0.19 -> 0.08 s per step with two
@@ -39,9 +40,9 @@ def _lerobot_libero():
     """LeRobot's LIBERO module, imported after `configure()` (offline assets, this install's config.yaml):
     hf-libero reads its config when first imported, so nothing here imports it at module level."""
     configure()
-    import lerobot.envs.libero
+    import lerobot.sim.integrations.libero
 
-    return lerobot.envs.libero
+    return lerobot.sim.integrations.libero
 
 
 def task_suite(name: str):
@@ -81,9 +82,12 @@ class _FastRendering:
     Each step first makes the env's own GL context current, so several envs in one process render correctly.
     """
 
-    def __init__(self, *args, fast_render: bool = False, **kwargs):
+    def __init__(self, *args, fast_render: bool = False, init_state_from_seed: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.fast_render = fast_render
+        #: with fixed init states, `reset(seed=s)` starts from init state s (the toolkit's batches), instead of
+        #: LeRobot's episode index and stride (`lerobot-eval`: states 0, 1, 2, ... whatever the seeds)
+        self.init_state_from_seed = init_state_from_seed
         self.used_init_states: list[int] = []  # the init state of every reset, in order
 
     def _note_init_state(self) -> None:
@@ -102,6 +106,8 @@ class _FastRendering:
         return super().step(action)
 
     def reset(self, seed=None, **kwargs):
+        if self.init_state_from_seed and seed is not None:
+            self.init_state_id = int(seed)
         self._make_current()
         observation, info = super().reset(seed=seed, **kwargs)
         self._note_init_state()

@@ -11,15 +11,14 @@ The protocol, written into every result file:
   rendering (read from the checkpoint's image features; `fast_render` must match the training data);
 - the policy's sampling noise is seeded with the first init state of every batch (envs run side by side).
 
-The env side is LeRobot's: `FastLiberoEnv` (LeRobot's `LiberoEnv`) in a `SyncVectorEnv`, the env
-processor `LiberoProcessorStep` from LeRobot's LIBERO env config, and `eval_policy`. The same run is
-`lerobot-eval --policy.path=CKPT --env.type=libero --env.task=libero_spatial --eval.n_episodes=50`;
-this command adds the per-episode records and the protocol the tables need.
+The env side is LeRobot's: `FastLiberoEnv` (LeRobot's `LiberoEnv`) in LeRobot's `LocalVectorEnv` of the
+`retovla_libero` env type (LIBERO's observation mapping: images upright, the 8-D state; no auto-reset, so
+no init state is used up), and `eval_policy`. The same run is `lerobot-eval --policy.path=CKPT
+--env.type=libero --env.task=libero_spatial --eval.n_episodes=50`; this command adds the per-episode
+records and the protocol the tables need.
 """
 
 from __future__ import annotations
-
-from .env import make_env
 
 
 def image_size_for_policy(policy) -> int:
@@ -42,35 +41,38 @@ def check_init_states(first: int, episodes: int) -> None:
         )
 
 
-def rollout_batch(policy, preprocessor, postprocessor, vec, start: int, env_processors) -> list[tuple[int, bool]]:
-    """`vec.num_envs` episodes (`retovla.evaluation.eval_batch`), env j from init state `start + j` (envs made
-    with init states) or from LIBERO's random placement with seed `start + j` (the validation split).
+def rollout_batch(policy, preprocessor, postprocessor, vec, start: int, env_processors=None) -> list[tuple[int, bool]]:
+    """`vec.num_envs` episodes (`retovla.evaluation.eval_batch`), env j reset with seed `start + j`: from init
+    state `start + j` (envs made with init states) or from LIBERO's random placement with that seed (the
+    validation split). `env_processors`: LeRobot's LIBERO env processors (identity; None: identity).
     Returns (the start it really began from, success) per episode."""
     from ...evaluation import eval_batch
 
-    for j, env in enumerate(vec.envs):
-        env.unwrapped.init_state_id = start + j  # LeRobot's counter: the state its next reset takes
     done = eval_batch(policy, preprocessor, postprocessor, vec, start, env_processors)
-    fixed = vec.envs[0].unwrapped.init_states
-    states = [env.unwrapped.used_init_states[-1] if fixed else start + j for j, env in enumerate(vec.envs)]
+    envs = [env.unwrapped for env in vec.envs]
+    fixed = envs[0].init_states
+    states = [env.used_init_states[-1] if fixed else start + j for j, env in enumerate(envs)]
     return [(states[int(ep["episode_ix"])], bool(ep["success"])) for ep in done]
 
 
 def vector_env(
     suite: str, task_id: int, count: int, image_size: int, fast_render: bool, episode_length: int, fixed: bool = True
 ):
-    """`count` envs of one task stepped together; each env takes one init state per rollout (set by
-    `rollout_batch`), or with `fixed=False` LIBERO's random placement of the seed it is reset with.
+    """`count` envs of one task stepped together: LeRobot's `LocalVectorEnv` of the `retovla_libero` env type
+    (`lerobot_envs.vector_env`). A reset with seed s takes init state s (`init_state_from_seed`), or with
+    `fixed=False` LIBERO's random placement of that seed; a finished env is not stepped again until the
+    next rollout."""
+    from ..lerobot_envs import vector_env as lerobot_vector_env
+    from .lerobot_env import LiberoEnvConfig
 
-    Each env is wrapped in LeRobot's `FreezeAfterEpisodeEnd` (lerobot.envs.utils): a finished sub-env is
-    neither stepped nor auto-reset until the next rollout (Gymnasium's auto-reset would use up an init state).
-    """
-    import gymnasium as gym
-    from lerobot.envs.utils import FreezeAfterEpisodeEnd
-
-    def factory(i: int):
-        env = make_env(suite, task_id, image_size, fixed, i, fast_render, episode_length, n_envs=count)
-        return FreezeAfterEpisodeEnd(env)
-
-    factories = [lambda i=i: factory(i) for i in range(count)]
-    return gym.vector.SyncVectorEnv(factories, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+    config = LiberoEnvConfig(
+        task=suite,
+        task_ids=[task_id],
+        observation_height=image_size,
+        observation_width=image_size,
+        fast_render=fast_render,
+        episode_length=episode_length,
+        init_states=fixed,
+        init_state_from_seed=True,
+    )
+    return lerobot_vector_env(config.sim_settings(), count, suite, task_id)

@@ -1,6 +1,6 @@
 """The offline spatial benchmark on Meta-World v3: suite, seeds, cameras, fast rendering, scripted experts.
 
-Built on LeRobot's own Meta-World env (`lerobot.envs.metaworld.MetaworldEnv`): `FastMetaworldEnv`
+Built on LeRobot's own Meta-World env (`lerobot.sim.integrations.metaworld.MetaworldEnv`): `FastMetaworldEnv`
 subclasses it to render at a chosen resolution, from one or two cameras, with shadows and
 multisampling off, and to expose the scripted expert. Observations keep LeRobot's layout
 (`pixels` -> `observation.image` for one camera or `observation.images.<camera>` for two, and
@@ -56,7 +56,7 @@ def suite_tasks(name_or_tasks: str) -> tuple[str, ...]:
     if not tasks or unknown:
         raise ValueError(
             f"Unknown Meta-World task(s) {unknown or [name_or_tasks]}: give a suite ({', '.join(SUITES)}) "
-            "or v3 task names such as push-v3 (see lerobot/envs/metaworld_config.json)."
+            "or v3 task names such as push-v3 (see lerobot/sim/integrations/metaworld_config.json)."
         )
     return tasks
 
@@ -89,9 +89,9 @@ def fast_env_class() -> type:
 def _lerobot_metaworld():
     """LeRobot's Meta-World module; MuJoCo renders headless through EGL unless MUJOCO_GL says otherwise."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import lerobot.envs.metaworld
+    import lerobot.sim.integrations.metaworld
 
-    return lerobot.envs.metaworld
+    return lerobot.sim.integrations.metaworld
 
 
 class _FastRendering:

@@ -10,7 +10,7 @@ noise is seeded with `start`.
 from __future__ import annotations
 
 from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert
-from .env import EnvSettings, make_env
+from .env import EnvSettings
 
 __all__ = ["ScriptedExpertConfig", "ScriptedExpertPolicy", "bind_expert", "settings_for_policy", "vector_env"]
 
@@ -40,7 +40,17 @@ def settings_for_policy(policy, episode_length: int = 200) -> EnvSettings:
 
 
 def vector_env(task: str, count: int, settings: EnvSettings):
-    """`count` envs of one task stepped together (Gymnasium's SyncVectorEnv)."""
-    import gymnasium as gym
+    """`count` envs of one task stepped together: LeRobot's `LocalVectorEnv` of the `retovla_metaworld` env
+    type (`lerobot_envs.vector_env`), env j reset with seed j of the rollout's seeds, a finished env not
+    stepped again until the next rollout."""
+    from ..lerobot_envs import vector_env as lerobot_vector_env
+    from .lerobot_env import MetaWorldEnvConfig
 
-    return gym.vector.SyncVectorEnv([lambda: make_env(task, settings) for _ in range(count)])
+    config = MetaWorldEnvConfig(
+        task=task,
+        cameras=",".join(settings.cameras),
+        image_size=settings.image_size,
+        episode_length=settings.episode_length,
+        fast_render=settings.fast_render,
+    )
+    return lerobot_vector_env(config.sim_settings(), count, task, 0)

@@ -9,21 +9,29 @@ observation keys are the dataset's (`observation.image` for one camera, `observa
 for two) and the images the ones the policy was trained on. The defaults are the main job's (corner2,
 64 px, 150 steps). `--seed=1000000` makes episode i start from the suite's held-out seed 1,000,000 + i
 (`retovla evaluate`'s); LeRobot's default seed 1000 is another range no training seed reaches.
-`--env.task` is a suite name (spatial, spatial-96, spatial-mini) or comma-separated v3 task names;
-each task is one group of LeRobot's results (`eval_info.json`'s `per_group`).
+`--env.task` is a suite name (spatial, spatial-96, spatial-mini) or comma-separated v3 task names, each a
+group of LeRobot's results (`eval_info.json`'s `per_group`); a suite's tasks are its group's task ids
+0, 1, ... in the suite's order (`SUITES`), as LeRobot's own Meta-World difficulty groups are. This module
+is also the type's LeRobot simulator integration (`env_fns`, `canonical_observation`; `lerobot_envs`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import partial
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from ..lerobot_envs import parse_cameras, vector_env
+from ..lerobot_envs import parse_cameras, register_integration, suite_settings
 from .env import CAMERAS, EnvSettings, camera_keys
+
+#: What the 4 numbers of the state and of an action are (LeRobot's Meta-World names).
+STATE_NAMES = ("eef.x", "eef.y", "eef.z", "gripper.opening")
+ACTION_NAMES = ("eef.delta.x", "eef.delta.y", "eef.delta.z", "gripper.command")
 
 
 @EnvConfig.register_subclass("retovla_metaworld")
@@ -63,13 +71,25 @@ class MetaWorldEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"settings": self.settings()}
+        return {"settings": dataclasses.asdict(self.settings())}
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        from .env import make_env, suite_tasks
+    def sim_settings(self) -> dict:
+        names = {"state_names": STATE_NAMES, "action_names": ACTION_NAMES, "robot_type": "sawyer"}
+        return suite_settings(self, **self.gym_kwargs) | names
 
-        settings = self.settings()
-        return {
-            task: {0: vector_env([partial(make_env, task, settings) for _ in range(n_envs)], use_async_envs)}
-            for task in suite_tasks(self.task)
-        }
+
+def env_fns(task: str, n_envs: int, settings: dict) -> dict[str, dict[int, list]]:
+    """LeRobot's integration entry: {group: {task id: [n_envs `FastMetaworldEnv` factories]}}, a group per
+    comma-separated part of `task` (a suite: its tasks in order; a v3 task name: that task)."""
+    from .env import make_env, suite_tasks
+
+    env_settings = EnvSettings(**settings)
+    groups = [g.strip() for g in task.split(",") if g.strip()]
+    return {
+        group: {i: [partial(make_env, name, env_settings)] * n_envs for i, name in enumerate(suite_tasks(group))}
+        for group in groups
+    }
+
+
+__all__ = ["MetaWorldEnvConfig", "canonical_observation", "env_fns"]
+register_integration("retovla_metaworld", __name__)

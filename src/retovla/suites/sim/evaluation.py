@@ -2,13 +2,11 @@
 
 One batch of the grid is one `eval_policy` call (`retovla.evaluation.eval_batch`) on `batch.count` envs
 of a task: env j starts from seed `start + j`, the policy's noise is seeded with `start`. The envs are
-LeRobot's vectorisation (`lerobot_envs.vector_env`: a finished env is frozen until the next rollout), so a
-batch costs its longest episode.
+LeRobot's vectorisation (`lerobot_envs.vector_env`: a `LocalVectorEnv` of the `retovla_sim` env type, in which a
+finished env is not stepped until the next rollout), so a batch costs its longest episode.
 """
 
 from __future__ import annotations
-
-from functools import partial
 
 from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert  # one config for every scripted expert
 
@@ -50,8 +48,10 @@ def check_policy_cameras(policy, keys: tuple[str, ...]) -> None:
 
 
 def vector_env(count: int, **env_kwargs):
-    """`count` envs of one task, stepped together (LeRobot's vectorisation, `lerobot_envs.vector_env`)."""
+    """`count` envs of one task (`SimEnv(**env_kwargs)`), stepped together (LeRobot's vectorisation,
+    `lerobot_envs.vector_env`)."""
     from ..lerobot_envs import vector_env as lerobot_vector_env
-    from .env import SimEnv
+    from .lerobot_env import settings
 
-    return lerobot_vector_env([partial(SimEnv, **env_kwargs) for _ in range(count)])
+    task = env_kwargs["task"]
+    return lerobot_vector_env(settings(task, {task: {0: env_kwargs}}), count)

@@ -7,7 +7,10 @@ The envs render as the demo recorder does: `--env.task` is the selection (all, o
 names), `--env.cameras` empty means each task's Table I cameras with the union observed (missing ones
 black), as `--suite sim` with no `cameras` option; otherwise every task must have the listed cameras.
 `--seed=1000000` makes episode i start from the suite's held-out seed 1,000,000 + i (`retovla
-evaluate`'s). Each task is one group of LeRobot's results (`eval_info.json`'s `per_group`).
+evaluate`'s). Each comma-separated task is one group of LeRobot's results (`eval_info.json`'s
+`per_group`); `all` is one group whose task ids are the tasks in the suite's order. This module is also the
+type's LeRobot simulator integration (`env_fns`, `canonical_observation`; `lerobot_envs`): the config
+resolves every task's `SimEnv` arguments (`SimSuite.env_kwargs`), the integration only makes the envs.
 """
 
 from __future__ import annotations
@@ -17,11 +20,12 @@ from functools import partial
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from ..lerobot_envs import vector_env
-from .control import ACTION_DIM  # neither module imports MuJoCo
-from .env import STATE_DIM, check_image_size
+from ..lerobot_envs import register_integration
+from .control import ACTION_DIM, ACTION_NAMES  # neither module imports MuJoCo
+from .env import FPS, STATE_DIM, STATE_NAMES, check_image_size
 
 
 @EnvConfig.register_subclass("retovla_sim")
@@ -56,12 +60,37 @@ class SimEnvConfig(EnvConfig):
     def gym_kwargs(self) -> dict:
         return {"image_size": self.image_size}
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        from .env import SimEnv
-
+    def sim_settings(self) -> dict:
         suite = self._suite()
-        out = {}
-        for task in suite.tasks():
-            kwargs = suite.env_kwargs(task, self.image_size)
-            out[task] = {0: vector_env([partial(SimEnv, **kwargs) for _ in range(n_envs)], use_async_envs)}
-        return out
+        tasks = suite.tasks()
+        if self.task in ("", "all"):
+            groups = {"all": {i: suite.env_kwargs(t, self.image_size) for i, t in enumerate(tasks)}}
+        else:
+            groups = {t: {0: suite.env_kwargs(t, self.image_size)} for t in tasks}
+        return settings("all" if self.task in ("", "all") else self.task, groups, self.fps)
+
+
+def settings(task: str, groups: dict[str, dict[int, dict]], fps: int = FPS) -> dict:
+    """LeRobot sim settings of `groups`, {group: {task id: `SimEnv` arguments}}, under the name `task`."""
+    names = {"state_names": STATE_NAMES, "action_names": ACTION_NAMES, "robot_type": "panda"}
+    return {
+        "type": "retovla_sim",
+        "task": task,
+        "fps": fps,
+        "control_mode": "delta",
+        "kwargs": {"envs": groups},
+    } | names
+
+
+def env_fns(task: str, n_envs: int, envs: dict[str, dict[int, dict]]) -> dict[str, dict[int, list]]:
+    """LeRobot's integration entry: `n_envs` `SimEnv` factories of every (group, task id) of `envs`."""
+    from .env import SimEnv
+
+    return {
+        group: {int(t): [partial(SimEnv, **kwargs)] * n_envs for t, kwargs in ids.items()}
+        for group, ids in envs.items()
+    }
+
+
+__all__ = ["SimEnvConfig", "canonical_observation", "env_fns", "settings"]
+register_integration("retovla_sim", __name__)

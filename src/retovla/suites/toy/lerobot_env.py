@@ -2,6 +2,9 @@
 
     lerobot-eval --env.type=retovla_toy --policy.path=CKPT --env.cameras=top --seed=10000
 
+This module is also the type's LeRobot simulator integration (`env_fns`, `canonical_observation`;
+`lerobot_envs`): one group `toy` with one task.
+
 `ToyEnv` is `task.rollout_success` step by step: `reset(seed=s)` draws the target as episode 0 of
 `rollout_success(seed=s)` does, the hand starts at the centre and moves by the clipped action, and the
 episode succeeds when the hand ends (after `frames` steps) within `tolerance` of the target. With
@@ -21,9 +24,10 @@ import numpy as np
 from gymnasium import spaces
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from ..lerobot_envs import parse_cameras, vector_env
+from ..lerobot_envs import parse_cameras, register_integration, suite_settings
 from .task import ACTION_DIM, STATE_DIM, TASK, render, sample_target
 
 MAX_STEP = 0.15  # the hand moves at most this far per step and axis (as in `rollout_success`)
@@ -113,6 +117,16 @@ class ToyEnvConfig(EnvConfig):
             "tolerance": self.tolerance,
         }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        kwargs = self.gym_kwargs
-        return {"toy": {0: vector_env([partial(ToyEnv, **kwargs) for _ in range(n_envs)], use_async_envs)}}
+    def sim_settings(self) -> dict:
+        return suite_settings(self, **self.gym_kwargs)
+
+
+def env_fns(task: str, n_envs: int, **kwargs) -> dict[str, dict[int, list]]:
+    """LeRobot's integration entry: `n_envs` `ToyEnv` factories of the one task, {"toy": {0: [...]}}."""
+    if task != "toy":
+        raise ValueError(f"the toy suite has one task, 'toy'; got {task!r}.")
+    return {"toy": {0: [partial(ToyEnv, **kwargs)] * n_envs}}
+
+
+__all__ = ["ToyEnv", "ToyEnvConfig", "canonical_observation", "env_fns"]
+register_integration("retovla_toy", __name__)
