@@ -78,6 +78,8 @@ def test_select_action_bit_identical(pair):
     assert not torch.equal(other, actions[0][0])
 
 
+# the float32 layout; the bfloat16 one has its own tolerance: test_dtypes.test_fast_path_on_lerobots_weight_layouts
+@pytest.mark.parametrize("pair", [(1, False), (2, False)], ids=["1cam", "2cam"], indirect=True)
 @pytest.mark.parametrize("k", [0, 2])
 def test_fast_inference_matches_lerobots_path(pair, k, monkeypatch):
     """The fast path (SDPA, per-chunk plan) against LeRobot's eager path: same actions within 1e-5 on the
@@ -85,8 +87,6 @@ def test_fast_inference_matches_lerobots_path(pair, k, monkeypatch):
     from lerobot_policy_retovla import fast_inference
 
     smol, _, cams = pair
-    if smol.config.load_vlm_weights:
-        pytest.skip("the bfloat16 layout has its own tolerance: test_dtypes.test_fast_path_on_lerobots_weight_layouts")
     torch.manual_seed(7)
     fields = policy_fields(smol.config.vlm_model_name, cameras=cams)
     policy = RetoVLAPolicy(RetoVLAConfig(**fields, num_register_tokens=k, register_layers="all"))
