@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -46,6 +45,7 @@ from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
+from retovla import machine as retovla_machine
 
 CHUNK, STATE, ACTION, TOKENS = 50, 6, 6, 24
 SHAPES = {"full": ("smolvlm2-500m-shape", 512), "tiny": ("tiny", 64)}
@@ -389,17 +389,7 @@ def peak_rss(shape: str, cameras: int, dtype: str, threads: int, device: str) ->
 
 
 def machine(device: str) -> str:
-    if device == "cuda":
-        return torch.cuda.get_device_name()
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name}, {os.cpu_count()} cores, {platform.system()}"
+    return torch.cuda.get_device_name() if device == "cuda" else retovla_machine.describe()
 
 
 def markdown(result: dict) -> str:
