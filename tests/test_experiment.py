@@ -65,7 +65,7 @@ def test_main_job_report_contents(minimal_run):
         assert (folder / png).stat().st_size > 5000, png
     assert json.loads((folder / "config.json").read_text())["steps"] == settings.steps
     commands = (folder / "commands.txt").read_text()
-    assert commands.count("lerobot.scripts.lerobot_train") == 2 and "--policy.num_register_tokens=2" in commands
+    assert commands.count("retovla.frame_cache") == 2 and "--policy.num_register_tokens=2" in commands
     for k in (0, 2):
         results = json.loads((out / "eval" / "seed0" / f"k{k}.json").read_text())
         assert [e["start"] for e in results["episodes"]] == [1_000_000, 1_000_001]

@@ -35,7 +35,7 @@ from .checkpoints import record_checkpoints
 from .records import check_data, data_listing_path
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
-from .training import TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
+from .training import RUNNERS, TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
 
 
 @dataclass
@@ -244,7 +244,7 @@ def train(
         log_freq=log_freq,
         num_workers=s.num_workers,
     )
-    entry = launcher(s.gpus) + args[1:3]  # [python | torchrun ...] -m lerobot.scripts.lerobot_train
+    entry = launcher(s.gpus) + args[1:3]  # [python | torchrun ...] -m retovla.frame_cache
     args = entry + args[3:]
     done = run / "done.json"
     if done.is_file() and not fresh:
@@ -288,9 +288,12 @@ PATH_ARGUMENTS = ("--dataset.root", "--output_dir", "--policy.vlm_model_name", "
 
 def same_command(recorded: list[str], args: list[str]) -> bool:
     """Whether a recorded lerobot-train command is `args`, with folder arguments compared as absolute paths
-    (relative ones against the current folder), so `--out runs/x` and `--out $PWD/runs/x` reuse one training."""
+    (relative ones against the current folder), so `--out runs/x` and `--out $PWD/runs/x` reuse one training;
+    LeRobot's script and the frame cache's (`training.RUNNERS`: the same batches) are one runner."""
 
     def absolute(arg: str) -> str:
+        if arg in RUNNERS:
+            return RUNNERS[0]
         key, sep, value = arg.partition("=")
         return f"{key}={Path(value).resolve()}" if sep and key in PATH_ARGUMENTS else arg
 

@@ -1,7 +1,9 @@
 """Runs LeRobot's own training script (`lerobot-train`) on a local dataset with a RetoVLA policy.
 
-Nothing here trains by hand: it builds the `lerobot-train` command line (the same one a user types)
-and runs it in a subprocess, so every run is reproducible from the printed command.
+Nothing here trains by hand: it builds the `lerobot-train` command line and runs it in a subprocess, so every
+run is reproducible from the printed command. The script is started as `python -m retovla.frame_cache`:
+LeRobot's `lerobot-train` with every frame decoded once (`retovla.frame_cache`), whose batches are LeRobot's
+bit for bit, so `lerobot-train` with the same arguments is the same run.
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ TINY_POLICY_DEFAULTS: dict[str, object] = {
     "train_expert_only": False,
     "freeze_vision_encoder": False,
 }
+
+
+#: The module the commands start: lerobot-train with the frame cache (`RUNNERS`: either gives the same run).
+TRAIN_MODULE = "retovla.frame_cache"
+RUNNERS = (TRAIN_MODULE, "lerobot.scripts.lerobot_train")
 
 
 def _cli_value(value: object) -> str:
@@ -52,7 +59,7 @@ def lerobot_train_command(
     args = [
         sys.executable,
         "-m",
-        "lerobot.scripts.lerobot_train",
+        TRAIN_MODULE,
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={dataset_root}",
         f"--output_dir={output_dir}",
