@@ -22,7 +22,8 @@ steps; the first window dropped: start-up; the frame cache's fill comes before t
 per candidate min/median/max over repetitions of: steps/s (1 / step_s), data_s (LeRobot 0.6 counts the
 preprocessor in it; 0.7 logs it apart as prep_s), updt_s, data_s / updt_s, peak resident memory of a run
 (`wait4`'s ru_maxrss: its largest process) and the wall time of the whole command. Run it alone: the host has
-2 cores and anything else running shifts every figure. The JSON names the machine (`retovla.machine`) and every candidate's stack.
+2 cores and anything else running shifts every figure. The JSON names the machine (`retovla.machine`) and
+every candidate's stack.
 """
 
 from __future__ import annotations
