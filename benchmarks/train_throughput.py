@@ -110,7 +110,7 @@ def summarise(log: str) -> dict:
 
 
 def one_round(cmds: list[list[str]], env: dict, logs: list[Path]) -> list[dict]:
-    """Start `cmds` together; wait for each with wait4 (its peak RSS); return their figures."""
+    """Start `cmds` together; wait for each with wait4 (its peak RSS); return each run's figures."""
     start = time.perf_counter()
     procs = []
     for cmd, log in zip(cmds, logs, strict=True):
@@ -125,60 +125,97 @@ def one_round(cmds: list[list[str]], env: dict, logs: list[Path]) -> list[dict]:
             raise RuntimeError(f"lerobot-train failed:\n{' '.join(cmd)}\n{text[-3000:]}")
         rows.append(summarise(text) | {"peak_rss_gib": usage.ru_maxrss / 2**20, "command": " ".join(cmd)})
     wall = time.perf_counter() - start
-    return [r | {"wall_s": wall, "job_steps_per_s": r["steps_per_s"] * len(cmds)} for r in rows]
+    return [r | {"wall_s": wall} for r in rows]
 
 
-def spread(runs: list[dict]) -> dict:
+def repetition(runs: list[dict]) -> dict:
+    """One repetition of a candidate from its concurrent runs: their means, and job steps/s = their sum."""
     keys = [k for k in runs[0] if k != "command"]
-    return {k: [min(r[k] for r in runs), statistics.median(r[k] for r in runs), max(r[k] for r in runs)] for k in keys}
+    return {k: statistics.mean(r[k] for r in runs) for k in keys} | {
+        "job_steps_per_s": sum(r["steps_per_s"] for r in runs)
+    }
+
+
+def spread(values: list[float]) -> list[float]:
+    return [min(values), statistics.median(values), max(values)]
+
+
+def report(payload: dict, baseline: str | None = None) -> str:
+    """The markdown table of a record: per candidate min [median] max over repetitions, and the per-repetition
+    ratios of steps/s and job steps/s to `baseline`'s (default: the first candidate)."""
+    cands = payload["candidates"]
+    baseline = baseline or next(iter(cands))
+    reps = {label: [repetition(r) for r in c["repetitions"]] for label, c in cands.items()}
+    lines = [
+        f"{payload['data']}, K={payload['registers']}, {payload['steps']} steps, {payload['date']}",
+        f"{payload['machine']}",
+        f"min / median / max over {payload['reps']} repetitions; ratios per repetition against {baseline}",
+        "",
+        "| candidate | spec | steps/s | x | job steps/s | x | data_s | prep_s | updt_s | data/updt | peak GiB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, rows in reps.items():
+        cells = [label, cands[label]["spec"]]
+        for key in ("steps_per_s", "job_steps_per_s"):
+            cells.append("{:.2f} / {:.2f} / {:.2f}".format(*spread([r[key] for r in rows])))
+            ratio = [r[key] / b[key] for r, b in zip(rows, reps[baseline], strict=True)]
+            cells.append("{:.2f} / {:.2f} / {:.2f}".format(*spread(ratio)))
+        keys = ("data_s", "prep_s", "updt_s", "data_over_updt", "peak_rss_gib")
+        cells += [f"{statistics.median(r[k] for r in rows):.3f}" for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def measure(args, cands: list[dict], versions: dict, tmp: Path) -> dict[str, list[list[dict]]]:
+    """{label: [the runs of each repetition]}, candidates alternating within each repetition."""
+    data = args.data_root or build_data(args.data, tmp / "data")
+    runs: dict[str, list[list[dict]]] = {c["label"]: [] for c in cands}
+    for rep in range(args.reps):
+        for c in cands:
+            outs = [tmp / f"{c['label']}-{rep}-{i}" for i in range(c["concurrent"])]
+            version = versions[c["label"]]["lerobot"]
+            cmds = [command(c, version, data, o, args.steps, args.log_freq, args.registers) for o in outs]
+            runs[c["label"]].append(one_round(cmds, c["env"], [o.with_suffix(".log") for o in outs]))
+            print(f"rep {rep} {c['label']}: {repetition(runs[c['label']][-1])['job_steps_per_s']:.2f} job steps/s")
+    return runs
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", choices=sorted(SUITES), default="metaworld", help="the suite whose data to build")
     parser.add_argument("--data-root", type=Path, default=None, help="an existing dataset folder (skips building)")
-    parser.add_argument("--candidate", action="append", required=True, help="LABEL=KEY=VALUE,... (module doc)")
+    parser.add_argument("--candidate", action="append", default=[], help="LABEL=KEY=VALUE,... (module doc)")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--log-freq", type=int, default=50)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--registers", type=int, default=2, help="K of the trained policy (0: SmolVLA)")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    parser.add_argument("--report", type=Path, default=None, help="print the table of a record; measure nothing")
+    parser.add_argument("--baseline", default=None, help="the candidate the ratios are to (default: the first)")
     args = parser.parse_args()
+    if args.report is not None:
+        print(report(json.loads(args.report.read_text()), args.baseline))
+        return
+    if not args.candidate:
+        parser.error("give at least one --candidate (or --report RECORD)")
     cands = [candidate(s) for s in args.candidate]
     versions = {
         c["label"]: json.loads(subprocess.run([c["python"], "-c", VERSIONS], env=c["env"], capture_output=True).stdout)
         for c in cands
     }
     print(f"Machine: {machine.describe()}; stacks: {versions}", flush=True)
-    runs: dict[str, list[dict]] = {c["label"]: [] for c in cands}
     with tempfile.TemporaryDirectory(prefix="train-throughput-") as tmp:
-        data = args.data_root or build_data(args.data, Path(tmp) / "data")
-        for rep in range(args.reps):
-            for c in cands:
-                outs = [Path(tmp) / f"{c['label']}-{rep}-{i}" for i in range(c["concurrent"])]
-                version = versions[c["label"]]["lerobot"]
-                cmds = [command(c, version, data, o, args.steps, args.log_freq, args.registers) for o in outs]
-                runs[c["label"]] += one_round(cmds, c["env"], [o.with_suffix(".log") for o in outs])
-                print(f"rep {rep} {c['label']}: {runs[c['label']][-1]['steps_per_s']:.2f} steps/s", flush=True)
-    print(f"\n{args.data_root or args.data}, K={args.registers}, {args.steps} steps; min / median / max of {args.reps}")
-    print("| candidate | spec | steps/s | job steps/s | data_s | prep_s | updt_s | data/updt | peak GiB | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    summary = {}
-    for c in cands:
-        s = spread(runs[c["label"]])
-        summary[c["label"]] = {"spec": c["spec"], "versions": versions[c["label"]], "min_median_max": s}
-        summary[c["label"]]["runs"] = runs[c["label"]]
-        cells = [f"{s[k][1]:.3f}" for k in ("data_s", "prep_s", "updt_s", "data_over_updt")]
-        print(
-            f"| {c['label']} | {c['spec']} | {s['steps_per_s'][1]:.2f} [{s['steps_per_s'][0]:.2f}, "
-            f"{s['steps_per_s'][2]:.2f}] | {s['job_steps_per_s'][1]:.2f} | {' | '.join(cells)} | "
-            f"{s['peak_rss_gib'][1]:.2f} | {s['wall_s'][1]:.0f} |"
-        )
+        runs = measure(args, cands, versions, Path(tmp))
+    payload = {"machine": machine.describe(), "cpu": machine.cpu(), "date": time.strftime("%Y-%m-%d %H:%M UTC")}
+    payload |= {"data": str(args.data_root or args.data), "registers": args.registers, "steps": args.steps}
+    payload |= {"log_freq": args.log_freq, "reps": args.reps}
+    payload["candidates"] = {
+        c["label"]: {"spec": c["spec"], "versions": versions[c["label"]], "repetitions": runs[c["label"]]}
+        for c in cands
+    }
+    print("\n" + report(payload, args.baseline))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        payload = {"machine": machine.describe(), "cpu": machine.cpu(), "date": time.strftime("%Y-%m-%d %H:%M UTC")}
-        payload |= {"data": str(args.data_root or args.data), "registers": args.registers, "steps": args.steps}
-        payload |= {"log_freq": args.log_freq, "reps": args.reps, "candidates": summary}
         args.out.write_text(json.dumps(payload, indent=2))
 
 
