@@ -1,15 +1,18 @@
-"""Evaluation speed-up of worker processes: one process vs `--workers N`, same checkpoint, same grid.
+"""Evaluation speed-up of worker processes: one process vs `--workers N`, same checkpoints, same grid.
 
-    .venv/bin/python benchmarks/eval_workers.py CKPT --suite metaworld:spatial --episodes 4 --reps 2 \
+    .venv/bin/python benchmarks/eval_workers.py CKPT [CKPT ...] --suite metaworld:spatial --episodes 4 --reps 2 \
         --out runs/bench/eval_workers_metaworld.json
 
-Each repetition runs the serial evaluation (one process, torch's default threads) and the parallel one
-(N workers, cores/N threads each) back to back, and checks that their episode records are identical.
+Each repetition evaluates every checkpoint in turn, as the main job does its test and validation runs, three
+ways back to back: serially (one process, torch's default threads), in N workers (cores/N threads each) started
+for each evaluation (the main job before issue 33), and in one pool of N workers kept for all of them
+(`parallel.EvalPool`, the main job since), and checks that their episode records are identical.
 With `--lerobot-async` (and `--batch-size` > 1) it also runs LeRobot 0.7's own parallel evaluation: one
 process with the policy, each batch's envs in LeRobot's env worker processes (`LocalVectorEnv`'s
 `use_async_envs`, as `lerobot-eval` runs them). Wall times include starting the workers (spawn, imports,
 loading the checkpoint), as a user sees them; an untimed one-episode run first loads this process's
-modules. Reports min/median/max seconds and the speed-up per repetition. Run it alone: the host has 2 cores.
+modules. Reports min/median/max seconds, episodes per minute and the speed-ups per repetition. Run it alone:
+the host has 2 cores.
 """
 
 from __future__ import annotations
@@ -25,13 +28,17 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from retovla import machine
 from retovla.evaluation import PolicySource, default_workers, evaluate_checkpoint
+from retovla.parallel import EvalPool
 from retovla.suites import EvalRun, get_suite
 
 
-def timed(suite, source: PolicySource, run: EvalRun, workers: int) -> tuple[float, dict]:
+def timed(suite, sources: list[PolicySource], run: EvalRun, workers: int, one_pool: bool = False):
+    """(seconds, the episodes of each source) of evaluating `sources` in turn."""
     started = time.perf_counter()
-    results = evaluate_checkpoint(suite, source, run, workers)
+    with EvalPool(suite, workers) if one_pool else contextlib.nullcontext() as pool:
+        results = [evaluate_checkpoint(suite, source, run, workers, pool=pool)["episodes"] for source in sources]
     return time.perf_counter() - started, results
 
 
@@ -54,7 +61,7 @@ def spread(values: list[float]) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint", help="a checkpoint folder (.../pretrained_model) trained on --suite")
+    parser.add_argument("checkpoint", nargs="+", help="checkpoint folders (.../pretrained_model) trained on --suite")
     parser.add_argument("--suite", default="metaworld:spatial", help="suite spec (default: metaworld:spatial)")
     parser.add_argument("--tasks", default=None, help="a subset of the suite's tasks")
     parser.add_argument("--option", action="append", default=[], help="suite option KEY=VALUE (repeatable)")
@@ -70,41 +77,46 @@ def main() -> None:
     options = dict(pair.split("=", 1) for pair in args.option)
     suite = get_suite(args.suite, options, args.tasks)
     run = EvalRun(args.episodes, episode_length=args.episode_length, batch_size=args.batch_size)
-    source = PolicySource(args.checkpoint, args.n_action_steps)
-    serial, parallel, lerobot, identical = [], [], [], True
-    timed(suite, source, EvalRun(1, episode_length=args.episode_length), 1)  # untimed: imports, first envs
+    sources = [PolicySource(c, args.n_action_steps) for c in args.checkpoint]
+    times: dict[str, list[float]] = {"serial": [], "parallel": [], "one_pool": [], "lerobot_async_envs": []}
+    identical = True
+    timed(suite, sources[:1], EvalRun(1, episode_length=args.episode_length), 1)  # untimed: imports, first envs
     for _ in range(args.reps):
-        s, one = timed(suite, source, run, 1)
-        p, many = timed(suite, source, run, args.workers)
-        serial.append(s)
-        parallel.append(p)
-        identical &= one["episodes"] == many["episodes"]
+        s, one = timed(suite, sources, run, 1)
+        p, many = timed(suite, sources, run, args.workers)
+        o, pooled = timed(suite, sources, run, args.workers, one_pool=True)
+        times["serial"] += [s]
+        times["parallel"] += [p]
+        times["one_pool"] += [o]
+        identical &= one == many == pooled
         if args.lerobot_async:
             with lerobot_async_envs():
-                a, envs = timed(suite, source, run, 1)
-            lerobot.append(a)
-            identical &= one["episodes"] == envs["episodes"]
+                a, envs = timed(suite, sources, run, 1)
+            times["lerobot_async_envs"] += [a]
+            identical &= one == envs
+    episodes = args.episodes * len(suite.tasks()) * len(sources)
     result = {
         "suite": suite.spec,
-        "checkpoint": args.checkpoint,
-        "episodes": args.episodes * len(suite.tasks()),
+        "checkpoints": args.checkpoint,
+        "episodes": episodes,
         "episode_length": args.episode_length,
         "batch_size": args.batch_size,
         "workers": args.workers,
         "cores": default_workers(),
-        "serial_s": spread(serial),
-        "parallel_s": spread(parallel),
-        "speedup": spread([s / p for s, p in zip(serial, parallel, strict=True)]),
-        **(
-            {
-                "lerobot_async_envs_s": spread(lerobot),
-                "lerobot_async_speedup": spread([s / a for s, a in zip(serial, lerobot, strict=True)]),
-            }
-            if lerobot
-            else {}
-        ),
-        "identical_episodes": identical,
+        "machine": machine.describe(),
+        "cpu": machine.cpu(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
+    for mode, seconds in times.items():
+        if seconds:
+            result[f"{mode}_s"] = spread(seconds)
+            result[f"{mode}_episodes_per_min"] = spread([60 * episodes / t for t in seconds])
+    result["speedup"] = spread([s / p for s, p in zip(times["serial"], times["parallel"], strict=True)])
+    result["one_pool_speedup"] = spread([p / o for p, o in zip(times["parallel"], times["one_pool"], strict=True)])
+    if times["lerobot_async_envs"]:
+        ratios = zip(times["serial"], times["lerobot_async_envs"], strict=True)
+        result["lerobot_async_speedup"] = spread([s / a for s, a in ratios])
+    result["identical_episodes"] = identical
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))

@@ -1,6 +1,7 @@
 """The main job at a minimal budget: every phase, the report's contents, caching and resume; and its statistics."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -66,6 +67,10 @@ def test_main_job_report_contents(minimal_run):
     assert json.loads((folder / "config.json").read_text())["steps"] == settings.steps
     commands = (folder / "commands.txt").read_text()
     assert commands.count("retovla.frame_cache") == 2 and "--policy.num_register_tokens=2" in commands
+    assert commands.count("OMP_NUM_THREADS=1 python") == 2  # pinned threads: the runs do not depend on the cores
+    for k in (0, 2):
+        record = json.loads((out / "train" / "seed0" / f"k{k}" / "done.json").read_text())
+        assert record["env"] == {"OMP_NUM_THREADS": "1"} and record["concurrent"] == len(os.sched_getaffinity(0))
     for k in (0, 2):
         results = json.loads((out / "eval" / "seed0" / f"k{k}.json").read_text())
         assert [e["start"] for e in results["episodes"]] == [1_000_000, 1_000_001]
@@ -307,3 +312,14 @@ def test_analysis_of_the_main_jobs_checkpoints(minimal_run, tmp_path):
     assert [(e["start"], e["success"]) for e in result["rollouts"]["episodes"]] == [
         (e["start"], e["success"]) for e in evaluated
     ]
+
+
+def test_training_runs_share_the_cores_only_on_cpu():
+    cores = len(os.sched_getaffinity(0))
+    s = preset("minimal")
+    assert s.concurrent_training() == cores and s.train_env() == {"OMP_NUM_THREADS": "1"}
+    assert preset("minimal", train_threads=2).concurrent_training() == max(1, cores // 2)
+    unpinned = preset("minimal", train_threads=0)  # torch's default threads: one run at a time
+    assert unpinned.concurrent_training() == 1 and unpinned.train_env() == {}
+    assert preset("minimal", device="cuda").concurrent_training() == 1
+    assert preset("minimal", device="cuda").train_env() == {}

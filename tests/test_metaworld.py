@@ -211,6 +211,27 @@ def test_workers_and_shards_give_the_serial_episodes(checkpoint, tmp_path):
         merge_shards([shards[0], {**shards[1], "split": "validation"}])
 
 
+def test_one_pool_serves_several_evaluations_as_their_own_pools_do(checkpoint):
+    """The main job's one `EvalPool` for all its evaluations: each gives the records of a pool of its own, also
+    when its workers switch policies in between (two sources: 2 and 1 actions executed per chunk)."""
+    import json
+
+    from retovla.evaluation import PolicySource, evaluate_checkpoint
+    from retovla.parallel import EvalPool
+
+    suite, run = get_suite(f"metaworld:{TASK}"), EvalRun(2, episode_length=8)
+    a, b = PolicySource(str(checkpoint), n_action_steps=2), PolicySource(str(checkpoint), n_action_steps=1)
+    alone = [evaluate_checkpoint(suite, s, run, workers=2) for s in (a, b)]
+    with EvalPool(suite, 2) as pool:
+        shared = [evaluate_checkpoint(suite, s, run, pool=pool) for s in (a, b, a)]
+
+    def records(results):  # as JSON stores them
+        return json.loads(json.dumps([[r["episodes"], r["protocol"], r["workers"]] for r in results]))
+
+    assert records(shared) == records([*alone, alone[0]])
+    assert records(alone[:1]) != records(alone[1:])  # the two sources' episodes differ: a switch could show
+
+
 def test_gripper_object_distance_is_the_envs_own():
     """The suite's distance hook gives ||tcp_center - p_obj|| as Meta-World's reward computes tcp_to_obj, per
     env of the open batch, along a moving arm; suites without privileged state say None."""

@@ -133,6 +133,7 @@ def _run(args: argparse.Namespace) -> None:
             "tasks": args.tasks,
             "device": args.device,
             "gpus": args.gpus,
+            "train_threads": args.train_threads,
         }.items()
         if value is not None
     }
@@ -159,7 +160,7 @@ def _run(args: argparse.Namespace) -> None:
 def _demo(args: argparse.Namespace) -> None:
     """`retovla demo` is `retovla run --preset demo --out runs/demo`."""
     args.preset = "demo"
-    for name in ("suite", "tasks", "option", "seeds", "registers", "gates", "device", "gpus"):
+    for name in ("suite", "tasks", "option", "seeds", "registers", "gates", "device", "gpus", "train_threads"):
         setattr(args, name, None)
     _run(args)
 
@@ -288,6 +289,13 @@ def _add_run(sub) -> None:
         type=int,
         default=None,
         help="> 1: data-parallel training over N processes, one per GPU (torchrun, LeRobot 0.7's launch)",
+    )
+    p.add_argument(
+        "--train-threads",
+        type=int,
+        default=None,
+        help="torch threads of each training run on CPU (default 1: the result does not depend on the machine's "
+        "cores, and cores/N runs train side by side); 0: torch's default, one per core",
     )
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_run)

@@ -129,22 +129,27 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     return i, n
 
 
+def eval_workers(workers: int | None, device: str) -> int:
+    """Evaluation processes: `workers`, or None: one per core on CPU, one on an accelerator."""
+    return workers if workers is not None else default_workers() if device == "cpu" else 1
+
+
 def evaluate_checkpoint(
-    suite, source: PolicySource, run, workers: int | None = None, shard: tuple[int, int] | None = None
+    suite, source: PolicySource, run, workers: int | None = None, shard: tuple[int, int] | None = None, pool=None
 ) -> dict:
     """Evaluate `source` on the suite's grid (`suite.batches(run)`), or on shard i of n of it (every n-th
-    batch from the i-th), in `workers` processes (None: one per core on CPU, one on an accelerator); the
-    result file's content."""
+    batch from the i-th), in `workers` processes (`eval_workers`), or in the started `pool`
+    (`parallel.EvalPool` of this suite, kept across evaluations); the result file's content."""
     source.check()
-    if workers is None:
-        workers = default_workers() if source.device == "cpu" else 1
     batches = suite.batches(run)
     if shard is not None:
         batches = batches[shard[0] :: shard[1]]
-    workers = max(1, min(workers, len(batches)))
+    workers = pool.workers if pool is not None else max(1, min(eval_workers(workers, source.device), len(batches)))
     if workers == 1:
         with source.open(suite) as (policy, pre, post):
             results = suite.evaluate(policy, pre, post, run, batches)
+    elif pool is not None:
+        results = pool.evaluate(source, run, batches)
     else:
         from .parallel import evaluate_in_workers
 

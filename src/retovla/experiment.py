@@ -16,15 +16,20 @@ under `out/` that is reused when it was finished with the same settings:
 An arm is a register count K and, for K > 0, a gate mode (`retovla.arms`): `k0`, `k2` (the paper's
 scalar gate), `k2_logit`, `k2_query` with `gates=("scalar", "logit", "query")`.
 
-An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own
+The training runs go first, side by side (`ExperimentSettings.concurrent_training`: on CPU cores // train_threads
+at a time, each with OMP_NUM_THREADS = train_threads), then the evaluations, one after another (each spread
+over the cores). An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own
 `--resume=true`; `fresh=True` redoes everything.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -32,6 +37,8 @@ from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
 from .checkpoints import record_checkpoints
+from .evaluation import eval_workers
+from .parallel import EvalPool
 from .records import check_data, data_listing_path
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
@@ -64,10 +71,24 @@ class ExperimentSettings:
     device: str = "cpu"
     gpus: int = 1  # > 1: data parallel over that many processes (torchrun, LeRobot 0.7's launch)
     num_workers: int = 0
+    # torch threads of each training run on CPU (OMP_NUM_THREADS; 0: torch's default, one per core). The
+    # result depends on it (the matmuls' reductions), so it is pinned, not taken from the machine; runs
+    # train side by side, cores // train_threads at a time (docs/performance.md, "Training throughput")
+    train_threads: int = 1
     policy_extra: dict = field(default_factory=dict)
 
     def make_suite(self) -> Suite:
         return get_suite(self.suite, self.suite_options, self.tasks)
+
+    def concurrent_training(self) -> int:
+        """How many training runs go at once: on CPU one per `train_threads` cores, else one."""
+        if self.device != "cpu" or self.gpus > 1 or self.train_threads < 1:
+            return 1
+        return max(1, len(os.sched_getaffinity(0)) // self.train_threads)
+
+    def train_env(self) -> dict[str, str]:
+        """The environment each training run gets on top of this one's (its thread count)."""
+        return {"OMP_NUM_THREADS": str(self.train_threads)} if self.device == "cpu" and self.train_threads else {}
 
     def data(self) -> DataBudget:
         return DataBudget(self.episodes_per_task, self.image_size, self.action_noise)
@@ -268,10 +289,12 @@ def train(
     log = run / ("train.log" if not resume else f"train.resume{step}.log")
     started = time.perf_counter()
     progress = Progress(s.steps, log_freq, f"train seed {seed} {_progress_name(arm)}", step)
-    run_lerobot_train(command, log_file=log, progress=progress)
+    run_lerobot_train(command, log_file=log, env=s.train_env(), progress=progress)
     logs = sorted(run.glob("train*.log"), key=lambda p: p.stat().st_mtime)
     record = {
         "command": args[1:],
+        "env": s.train_env(),
+        "concurrent": s.concurrent_training(),
         "checkpoint": str(last),
         "seconds": time.perf_counter() - started,
         "log_freq": log_freq,
@@ -311,9 +334,17 @@ def same_spec(cached: dict, spec: dict) -> bool:
 
 
 def evaluate_run(
-    s: ExperimentSettings, suite: Suite, checkpoint: str, record: dict, path: Path, run: EvalRun, fresh: bool = False
+    s: ExperimentSettings,
+    suite: Suite,
+    checkpoint: str,
+    record: dict,
+    path: Path,
+    run: EvalRun,
+    fresh: bool = False,
+    pool=None,
 ) -> dict:
-    """One checkpoint on one split, cached in `path` (reused when made with the same settings)."""
+    """One checkpoint on one split, cached in `path` (reused when made with the same settings); in `pool`
+    (`parallel.EvalPool`) when given."""
     from .evaluation import PolicySource, evaluate_checkpoint, save_results
 
     spec = {"checkpoint": checkpoint, "trained": record["command"], "episodes": run.episodes, "split": run.split}
@@ -328,7 +359,8 @@ def evaluate_run(
             f"The checkpoint {checkpoint} is gone and {path} holds no evaluation of it with these settings. "
             "Restore the checkpoint, or pass --fresh to train again."
         )
-    results = evaluate_checkpoint(suite, PolicySource(checkpoint, s.n_action_steps, s.device), run, s.eval_workers)
+    source = PolicySource(checkpoint, s.n_action_steps, s.device)
+    results = evaluate_checkpoint(suite, source, run, s.eval_workers, pool=pool)
     results["spec"] = spec
     save_results(results, path)
     return results
@@ -347,28 +379,31 @@ def evaluate_policy(
     out: Path,
     fresh: bool = False,
     gate: str = DEFAULT_GATE,
+    pool=None,
 ) -> dict:
     """The last checkpoint on the test split; with `val_episodes`, every saved checkpoint on the validation
-    split and the best of them (`checkpoints.best_step`) on the test split too."""
+    split and the best of them (`checkpoints.best_step`) on the test split too; in `pool` when given."""
     from .checkpoints import best_step
 
     arm = Arm(k, gate)
     folder, name, stem = out / "eval" / f"seed{seed}", f"seed {seed} {_progress_name(arm)}", arm.name
     test = s.eval_run(progress=f"eval {name}")
     entry = {"seed": seed, "k": k, "gate": gate, "train": record}
-    entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"{stem}.json", test, fresh)
+    entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"{stem}.json", test, fresh, pool)
     if not s.val_episodes:
         return entry
     saved = {int(step): model for step, model in record["saved"].items()}  # recorded: the files may be gone
     val = replace(test, episodes=s.val_episodes, split="validation", progress=f"validation {name}")
     validation = {
-        step: evaluate_run(s, suite, str(model), record, folder / f"{stem}_validation_step{step}.json", val, fresh)
+        step: evaluate_run(
+            s, suite, str(model), record, folder / f"{stem}_validation_step{step}.json", val, fresh, pool
+        )
         for step, model in saved.items()
     }
     best, last = best_step(validation), max(saved)
     best_eval = entry["eval"]
     if best != last:
-        best_eval = evaluate_run(s, suite, str(saved[best]), record, folder / f"{stem}_best.json", test, fresh)
+        best_eval = evaluate_run(s, suite, str(saved[best]), record, folder / f"{stem}_best.json", test, fresh, pool)
     return entry | {"validation": validation, "best": {"step": best, "last_step": last, "eval": best_eval}}
 
 
@@ -382,10 +417,14 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
     suite, arms = s.make_suite(), s.arms()
     vlm = ensure_tiny_vlm("tiny")
     data = build_data(s, suite, out, fresh)
-    runs = []
-    for seed in s.seeds:
-        for arm in arms:
-            record = train(s, suite, data, vlm, seed, arm.k, out, fresh, gate=arm.gate)
-            runs.append(evaluate_policy(s, suite, record, seed, arm.k, out, fresh, gate=arm.gate))
+    plan = [(seed, arm) for seed in s.seeds for arm in arms]
+    with ThreadPoolExecutor(max_workers=s.concurrent_training()) as pool:  # each thread waits on a lerobot-train
+        records = list(pool.map(lambda p: train(s, suite, data, vlm, p[0], p[1].k, out, fresh, p[1].gate), plan))
+    workers = eval_workers(s.eval_workers, s.device)  # one pool of workers for every evaluation of the job
+    with EvalPool(suite, workers) if workers > 1 else contextlib.nullcontext() as pool:
+        runs = [
+            evaluate_policy(s, suite, record, seed, arm.k, out, fresh, gate=arm.gate, pool=pool)
+            for record, (seed, arm) in zip(records, plan, strict=True)
+        ]
     wall = time.perf_counter() - started
     return write_report(s, suite, runs, out / "report", wall_s=wall, command=command, data=data)

@@ -534,7 +534,8 @@ def _write_files(s, runs: list[dict], folder: Path, command: str, data: Path, su
     """commands.txt, config.json and summary.json; the report's lines that point to them."""
     commands = [f"# {command}" if command else "# (called from Python)", f"# data: {data}"]
     for run in runs:
-        commands.append("python " + " ".join(run["train"]["command"]))
+        env = "".join(f"{k}={v} " for k, v in run["train"].get("env", {}).items())
+        commands.append(f"{env}python " + " ".join(run["train"]["command"]))
     (folder / "commands.txt").write_text("\n".join(commands) + "\n")
     (folder / "config.json").write_text(json.dumps(asdict(s), indent=2, default=str))
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
