@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/train_throughput.py --data metaworld --steps 300 --reps 3 \
         --candidate today=runner=lerobot --candidate cache=runner=frame-cache \
         --out runs/bench/train_throughput_metaworld.json
+    .venv/bin/python benchmarks/train_throughput.py --data-root DATA --loader-batches 300   # the loaders alone
 
 Data: `--data metaworld` or `sim` builds the main job's default demonstrations of that suite once
 (`metaworld:spatial`: 1 camera; `sim`, the paper's five tasks: 3 cameras; 10 per task at 64 px, noise 0.1),
@@ -166,6 +167,47 @@ def report(payload: dict, baseline: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def loader(root: Path, batches: int, chunk: int = 10, seed: int = 1000) -> dict:
+    """LeRobot's loader against the frame cache on `root`, as lerobot-train builds them for the main job (batch
+    16, the action chunk as delta window, the sampler and generator of `seed`, no workers): ms per batch of each
+    (median of 5 passes over `batches` batches, the first batch untimed) and whether all `batches` batches are
+    equal bit for bit, keys and order included."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.sampler import EpisodeAwareSampler
+
+    from retovla.frame_cache import cache_frames
+
+    def make() -> LeRobotDataset:
+        fps = LeRobotDataset("local/retovla_bench", root=root).meta.fps
+        deltas = {"action": [i / fps for i in range(chunk)]}
+        return LeRobotDataset("local/retovla_bench", root=root, delta_timestamps=deltas, return_uint8=True)
+
+    def batches_of(ds) -> list[dict]:
+        sampler = EpisodeAwareSampler(
+            ds.meta.episodes["dataset_from_index"], ds.meta.episodes["dataset_to_index"], shuffle=True, seed=seed
+        )
+        generator = torch.Generator().manual_seed(seed)
+        it = iter(torch.utils.data.DataLoader(ds, batch_size=16, sampler=sampler, generator=generator))
+        return [next(it) for _ in range(batches)]
+
+    theirs, start = make(), time.perf_counter()
+    ours, fill_s = cache_frames(make()), time.perf_counter() - start
+    equal = all(
+        list(a) == list(b) and all(torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k] for k in a)
+        for a, b in zip(batches_of(ours), batches_of(theirs), strict=True)
+    )
+    timing = {}
+    for name, ds in (("lerobot", theirs), ("frame_cache", ours)):
+        passes = []
+        for _ in range(5):
+            start = time.perf_counter()
+            batches_of(ds)
+            passes.append((time.perf_counter() - start) / batches * 1e3)
+        timing[f"{name}_ms_per_batch"] = statistics.median(passes)
+    return {"batches": batches, "bit_equal": equal, "fill_s": fill_s, **timing}
+
+
 def measure(args, cands: list[dict], versions: dict, tmp: Path) -> dict[str, list[list[dict]]]:
     """{label: [the runs of each repetition]}, candidates alternating within each repetition."""
     data = args.data_root or build_data(args.data, tmp / "data")
@@ -192,9 +234,21 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     parser.add_argument("--report", type=Path, default=None, help="print the table of a record; measure nothing")
     parser.add_argument("--baseline", default=None, help="the candidate the ratios are to (default: the first)")
+    parser.add_argument(
+        "--loader-batches", type=int, default=0, help="N > 0: compare LeRobot's loader and the frame cache alone "
+        "on N batches of --data-root (bit for bit, ms per batch); no training",
+    )  # fmt: skip
     args = parser.parse_args()
     if args.report is not None:
         print(report(json.loads(args.report.read_text()), args.baseline))
+        return
+    if args.loader_batches:
+        result = {"machine": machine.describe(), "cpu": machine.cpu(), "date": time.strftime("%Y-%m-%d %H:%M UTC")}
+        result |= {"data": str(args.data_root)} | loader(args.data_root, args.loader_batches)
+        print(json.dumps(result, indent=2))
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(result, indent=2))
         return
     if not args.candidate:
         parser.error("give at least one --candidate (or --report RECORD)")

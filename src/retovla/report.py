@@ -376,12 +376,19 @@ def _validation_seconds(run: dict) -> float:
     return best + sum(v["seconds"] for v in run["validation"].values())
 
 
-def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float) -> list[str]:
+def _side_by_side(runs: list[dict]) -> str:
+    """' (the sum over N runs, M trained at a time)' where training runs overlapped (`train_threads`)."""
+    at_once = max((r["train"].get("concurrent", 1) for r in runs), default=1)
+    return f" (the sum over {len(runs)} runs, {at_once} trained at a time)" if at_once > 1 and len(runs) > 1 else ""
+
+
+def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float, runs: list[dict]) -> list[str]:
     """The title, the setup, the machine and phase times, and what trains."""
     return [
         *_setup_lines(s, suite),
         f"Machine: {machine.describe()}; {platform.system()}, device {s.device}. Time of the phases when they "
-        f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min, evaluation "
+        f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min{_side_by_side(runs)}, "
+        "evaluation "
         f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min "
         f"(total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
         f"{wall_s / 60:.1f} min (finished phases are reused).",
@@ -553,7 +560,7 @@ def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, comman
     """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json."""
     folder.mkdir(parents=True, exist_ok=True)
     base_k, others = 0, [arm for arm in s.arms() if arm.k]
-    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s) + _gate_lines(s)
+    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s, runs) + _gate_lines(s)
     summary: dict = {"settings": asdict(s), "wall_s": wall_s, "comparisons": {}}
     comparisons = {}
     for arm in others:
