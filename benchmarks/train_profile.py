@@ -9,6 +9,8 @@ step, and the share of the step outside any op (`update_policy`'s self time: Pyt
 Part 2, AdamW: torch's three implementations on the tiny RetoVLA's trainable parameters with the main job's
 hyper-parameters: ms per step (median of 30) and whether the parameters after 30 steps (same gradients) equal
 the for-loop implementation's (torch's default on CPU, what LeRobot's AdamWConfig builds) bit for bit.
+Part 3, threads: the same command for `--threads-steps` steps at OMP_NUM_THREADS 1 (twice) and 2: whether the
+saved weights are equal bit for bit, and the largest difference (the matmuls' reductions split differently).
 Run it alone on an idle machine; the JSON names it.
 """
 
@@ -89,6 +91,36 @@ def profile_step(args, tmp: Path) -> dict:
     return json.loads(lines[0][len(MARK) :])
 
 
+def threads(args, tmp: Path) -> dict:
+    """The weights after `args.threads_steps` steps at 1, 1 and 2 threads: equal, and the largest difference."""
+    import torch
+    from safetensors.torch import load_file
+
+    from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
+    from retovla.experiment import ExperimentSettings, policy_fields
+    from retovla.training import lerobot_train_command, run_lerobot_train
+
+    s, weights = ExperimentSettings(steps=args.threads_steps), []
+    for i, count in enumerate((1, 1, 2)):
+        out = tmp / f"threads{i}"
+        train = lerobot_train_command(
+            args.data_root, out, policy_fields(s, ensure_tiny_vlm(), args.registers), steps=s.steps,
+            batch_size=s.batch_size, log_freq=s.steps, repo_id="local/retovla_profile",
+        )  # fmt: skip
+        run_lerobot_train(train, log_file=out.with_suffix(".log"), env={"OMP_NUM_THREADS": str(count)})
+        weights.append(load_file(out / "checkpoints/last/pretrained_model/model.safetensors"))
+
+    def gap(a, b) -> float:
+        return max((a[k].double() - b[k].double()).abs().max().item() for k in a)
+
+    return {
+        "steps": args.threads_steps,
+        "one_thread_twice_bit_equal": all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0]),
+        "one_vs_two_threads_bit_equal": all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0]),
+        "one_vs_two_threads_max_abs_difference": gap(weights[0], weights[2]),
+    }
+
+
 def adamw(data: Path, registers: int) -> dict:
     """AdamW implementations on the tiny policy's trainable parameters (for `data`'s features): ms per step,
     bit-equal to the for-loop."""
@@ -142,12 +174,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of the profiled run (default 1)")
     parser.add_argument("--skip", type=int, default=30, help="steps before the profile starts")
     parser.add_argument("--steps", type=int, default=30, help="steps profiled")
+    parser.add_argument("--threads-steps", type=int, default=30, help="steps of part 3 (0: skip it)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     from retovla import machine
 
     with tempfile.TemporaryDirectory(prefix="train-profile-") as tmp:
         step = profile_step(args, Path(tmp))
+        numerics = threads(args, Path(tmp)) if args.threads_steps else None
     result = {"machine": machine.describe(), "cpu": machine.cpu(), "date": time.strftime("%Y-%m-%d %H:%M UTC")}
     result |= {
         "data": str(args.data_root),
@@ -166,6 +200,7 @@ def main() -> None:
             f"AdamW {name}: {a['ms_per_step']:.2f} ms/step, bit-equal {a['bit_equal']}, "
             f"max diff {a['max_abs_difference']:.2e}"
         )
+    print(f"threads: {numerics}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2))
