@@ -30,6 +30,7 @@ every candidate's stack.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
@@ -169,12 +170,13 @@ def report(payload: dict, baseline: str | None = None) -> str:
 
 def loader(root: Path, batches: int, chunk: int = 10, seed: int = 1000) -> dict:
     """LeRobot's loader against the frame cache on `root`, as lerobot-train builds them for the main job (batch
-    16, the action chunk as delta window, the sampler and generator of `seed`, no workers): ms per batch of each
-    (median of 5 passes over `batches` batches, the first batch untimed) and whether all `batches` batches are
-    equal bit for bit, keys and order included."""
+    16, the action chunk as delta window, the sampler and generator of `seed`, no workers, epoch after epoch): ms
+    per batch of each (median of 5 passes over `batches` batches) and whether all `batches` batches are equal bit
+    for bit, keys and order included."""
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.sampler import EpisodeAwareSampler
+    from lerobot.utils.utils import cycle
 
     from retovla.frame_cache import cache_frames
 
@@ -183,13 +185,15 @@ def loader(root: Path, batches: int, chunk: int = 10, seed: int = 1000) -> dict:
         deltas = {"action": [i / fps for i in range(chunk)]}
         return LeRobotDataset("local/retovla_bench", root=root, delta_timestamps=deltas, return_uint8=True)
 
-    def batches_of(ds) -> list[dict]:
+    def batches_of(ds):
+        """The loader's first `batches` batches, epoch after epoch, as lerobot-train's `cycle` gives them."""
         sampler = EpisodeAwareSampler(
             ds.meta.episodes["dataset_from_index"], ds.meta.episodes["dataset_to_index"], shuffle=True, seed=seed
         )
-        generator = torch.Generator().manual_seed(seed)
-        it = iter(torch.utils.data.DataLoader(ds, batch_size=16, sampler=sampler, generator=generator))
-        return [next(it) for _ in range(batches)]
+        loader = torch.utils.data.DataLoader(
+            ds, batch_size=16, sampler=sampler, generator=torch.Generator().manual_seed(seed)
+        )
+        yield from itertools.islice(cycle(loader), batches)
 
     theirs, start = make(), time.perf_counter()
     ours, fill_s = cache_frames(make()), time.perf_counter() - start
@@ -202,7 +206,8 @@ def loader(root: Path, batches: int, chunk: int = 10, seed: int = 1000) -> dict:
         passes = []
         for _ in range(5):
             start = time.perf_counter()
-            batches_of(ds)
+            for _ in batches_of(ds):
+                pass
             passes.append((time.perf_counter() - start) / batches * 1e3)
         timing[f"{name}_ms_per_batch"] = statistics.median(passes)
     return {"batches": batches, "bit_equal": equal, "fill_s": fill_s, **timing}

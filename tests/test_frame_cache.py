@@ -113,3 +113,10 @@ def test_lerobot_train_through_the_cache_is_the_same_run(toy, tiny_vlm, tmp_path
     assert "Frame cache on" in (tmp_path / "retovla.frame_cache.log").read_text()
     ours, theirs = weights.values()
     assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+
+
+def test_a_reader_of_another_storage_format_is_kept(toy):
+    ds = dataset(toy)
+    other = object()  # what a streaming dataset or a Lance-format reader would hold instead of a DatasetReader
+    ds.reader = other
+    assert "own reader" in frame_cache.uncovered(ds) and frame_cache.cache_frames(ds).reader is other

@@ -39,8 +39,8 @@ FILL_CHUNK = 512
 def uncovered(dataset: LeRobotDataset) -> str | None:
     """Why `dataset` keeps LeRobot's reader (None: the cache covers it)."""
     meta = dataset.meta
-    if not isinstance(dataset.reader, DatasetReader):
-        return f"storage format {meta.storage_format!r} has its own reader"
+    if not isinstance(getattr(dataset, "reader", None), DatasetReader):
+        return "a streaming dataset, or a storage format with its own reader"
     if meta.video_keys or meta.depth_keys:
         return "video or depth cameras are decoded by LeRobot's video path"
     if any(key in LANGUAGE_COLUMNS for key in meta.features):
