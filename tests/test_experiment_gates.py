@@ -83,7 +83,7 @@ def fake_train(monkeypatch):
     """lerobot-train replaced: each call records its command and writes a `last` checkpoint at step 4."""
     calls = []
 
-    def run(command, log_file, progress):
+    def run(command, log_file, progress, env=None):
         calls.append(command)
         last = Path(log_file).parent / "lerobot" / "checkpoints" / "last"  # the log is <run>/train*.log
         (last / "pretrained_model").mkdir(parents=True, exist_ok=True)
