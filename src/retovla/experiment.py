@@ -17,9 +17,10 @@ An arm is a register count K and, for K > 0, a gate mode (`retovla.arms`): `k0`,
 scalar gate), `k2_logit`, `k2_query` with `gates=("scalar", "logit", "query")`.
 
 The training runs go first, side by side (`ExperimentSettings.concurrent_training`: on CPU cores // train_threads
-at a time, each with OMP_NUM_THREADS = train_threads), then the evaluations, one after another (each spread
-over the cores). An interrupted training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own
-`--resume=true`; `fresh=True` redoes everything.
+at a time, each with OMP_NUM_THREADS = train_threads), then the evaluations, one after another in one pool of
+worker processes kept for the job (`parallel.EvalPool`, one worker per core by default). An interrupted
+training (Ctrl-C, kill) resumes from its last checkpoint with LeRobot's own `--resume=true`; `fresh=True`
+redoes everything.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
 from .checkpoints import record_checkpoints
-from .evaluation import eval_workers
+from .evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
 from .parallel import EvalPool
 from .records import check_data, data_listing_path
 from .suites import DataBudget, EvalRun, Suite, get_suite
@@ -345,8 +346,6 @@ def evaluate_run(
 ) -> dict:
     """One checkpoint on one split, cached in `path` (reused when made with the same settings); in `pool`
     (`parallel.EvalPool`) when given."""
-    from .evaluation import PolicySource, evaluate_checkpoint, save_results
-
     spec = {"checkpoint": checkpoint, "trained": record["command"], "episodes": run.episodes, "split": run.split}
     spec.update(n_action_steps=s.n_action_steps, episode_length=s.eval_episode_length, suite=suite.spec)
     spec["noise"] = "seeded per batch"  # the grid of `Suite.batches` (results before it seeded per task)

@@ -3,7 +3,7 @@
 Nothing here trains by hand: it builds the `lerobot-train` command line and runs it in a subprocess, so every
 run is reproducible from the printed command. The script is started as `python -m retovla.frame_cache`:
 LeRobot's `lerobot-train` with every frame decoded once (`retovla.frame_cache`), whose batches are LeRobot's
-bit for bit, so `lerobot-train` with the same arguments is the same run.
+bit for bit, so `lerobot-train` with the same arguments (and thread count) is the same run.
 """
 
 from __future__ import annotations
