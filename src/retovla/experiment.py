@@ -108,9 +108,9 @@ class ExperimentSettings:
         return plan_arms(self.registers, self.gates)
 
 
-#: Named budgets. "default" fits 20 minutes on 2 CPU cores; "stats" is the statistically meaningful
-#: run (3 training seeds, 50 held-out episodes per task); "demo" the toy task in minutes; "minimal"
-#: and "libero-minimal" are for tests.
+#: Named budgets. "default" takes about 10 minutes on 2 CPU cores (9.1 min, docs/performance.md); "stats" is
+#: the statistically meaningful run (3 training seeds, 50 held-out episodes per task); "demo" the toy task in
+#: minutes; "minimal" and "libero-minimal" are for tests.
 PRESETS: dict[str, dict] = {
     "default": {},
     "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000, "val_episodes": 10},
@@ -161,7 +161,8 @@ PRESETS: dict[str, dict] = {
         "val_episodes": 0,
     },
     # the meaningful run on the same five tasks: 450 paired test episodes (5 tasks x 30 x 3 training seeds)
-    # detect +12%p (Table III's MSR gain) at any discordance (docs/benchmark.md, "Power"); sized for a GPU
+    # detect +12%p (Table III's MSR gain) at any discordance (docs/benchmark.md, "Power"); about 5-8.5 h on 2
+    # CPU cores, most of it simulation (computed: docs/performance.md, "Training throughput")
     "sim-stats": {
         "suite": "sim",
         "seeds": (0, 1, 2),
