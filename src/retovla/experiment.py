@@ -161,7 +161,7 @@ PRESETS: dict[str, dict] = {
         "val_episodes": 0,
     },
     # the meaningful run on the same five tasks: 450 paired test episodes (5 tasks x 30 x 3 training seeds)
-    # detect +12%p (Table III's MSR gain) at any discordance (docs/benchmark.md, "Power"); about 5-8.5 h on 2
+    # detect +12%p (Table III's MSR gain) at discordance up to psi = 0.5 (docs/benchmark.md, "Power"); 5-8.5 h on 2
     # CPU cores, most of it simulation (computed: docs/performance.md, "Training throughput")
     "sim-stats": {
         "suite": "sim",
