@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
-from retovla import machine
+from retovla import machine, training
 from retovla.experiment import ExperimentSettings, policy_fields
 from retovla.training import lerobot_train_command
 
@@ -51,7 +51,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 WINDOW = re.compile(r" step:\S+ smpl:.*")
 FIELD = re.compile(r"(data_s|prep_s|updt_s|step_s):([\d.]+)")
 VERSIONS = "import importlib.metadata as m, json; print(json.dumps({p: m.version(p) for p in ('lerobot', 'torch')}))"
-RUNNERS = {"lerobot": "lerobot.scripts.lerobot_train", "frame-cache": "retovla.frame_cache"}
+RUNNERS = {"lerobot": training.RUNNERS[1], "frame-cache": training.TRAIN_MODULE}
 SUITES = {"metaworld": "metaworld:spatial", "sim": "sim"}
 
 

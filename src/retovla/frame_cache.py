@@ -1,7 +1,7 @@
 """Every frame decoded once: lerobot-train's batches served from memory, identical to LeRobot's loader.
 
 LeRobot 0.7's `DatasetReader` reads each batch from Arrow: the rows' PNG images are decoded again on
-every access and the action chunk is gathered through the `datasets` formatter (profiled in
+every access and the action chunk is gathered through the `datasets` formatter (measured in
 docs/performance.md, "Training throughput"). `FrameCacheReader` is that reader with one method changed,
 `get_items`: at start it reads the whole dataset once through LeRobot's own reader, keeps each column as
 one tensor (images as uint8 (N, H, W, 3), turned into float (3, H, W) per batch by the same operations as
@@ -11,8 +11,9 @@ compares hundreds of batches bit for bit).
 
     python -m retovla.frame_cache --dataset.repo_id=... --policy.type=retovla ...   # lerobot-train's arguments
 
-Datasets it does not cover (video or depth cameras, language columns, non-RGB images, or frames that
-would take more than `MAX_FRACTION` of the free memory) keep LeRobot's reader, with a log line saying why.
+Datasets it does not cover (video or depth cameras, language columns, streaming or another storage format,
+frames that would take more than `MAX_FRACTION` of the free memory) keep LeRobot's reader, with a log line
+saying why; a non-RGB image feature is refused while filling, with the fix (LeRobot's own `lerobot-train`).
 """
 
 from __future__ import annotations
@@ -119,7 +120,10 @@ class FrameCacheReader(DatasetReader):
 def _rgb(key: str, image) -> np.ndarray:
     """A PIL image as uint8 (H, W, 3), as LeRobot's ToTensor reads it; other modes are refused."""
     if image.mode != "RGB":
-        raise ValueError(f"{key}: image mode {image.mode!r}; the frame cache holds RGB images only.")
+        raise ValueError(
+            f"{key}: image mode {image.mode!r}; the frame cache holds RGB images only. Train with LeRobot's own "
+            "`lerobot-train` (the same arguments) for this dataset."
+        )
     return np.asarray(image)
 
 
