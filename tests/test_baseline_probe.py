@@ -25,3 +25,26 @@ def test_probe_trains_the_baseline_once_and_evaluates_each_horizon(tmp_path):
     done = tmp_path / "train" / "seed0" / "k0" / "done.json"
     before = done.stat().st_mtime_ns
     assert probe.probe(args) == rows and done.stat().st_mtime_ns == before  # finished phases are reused
+
+
+def test_probe_on_validation_starts_with_an_earlier_checkpoint_makes_the_map(tmp_path):
+    spec = importlib.util.spec_from_file_location("baseline_probe", BENCH / "baseline_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    argv = ["--suite", "metaworld:button-press-topdown-v3", "--preset", "minimal", "--eval-episodes", "2"]
+    argv += ["--split", "validation", "--earlier-episodes", "1", "--eval-workers", "1"]
+    rows = probe.probe(probe.parse_args([*argv, "--out", str(tmp_path / "p")]))
+    assert [(r["step"], r["split"]) for r in rows] == [(4, "validation"), (2, "validation")]
+    assert [r["per_task"]["button-press-topdown-v3"][-2:] for r in rows] == ["/2", "/1"]
+    for step, episodes in ((4, 2), (2, 1)):  # the main job's validation names, its starts
+        results = json.loads((tmp_path / "p" / "eval" / f"k0_validation_step{step}.json").read_text())
+        assert results["spec"]["split"] == "validation" and results["spec"]["episodes"] == episodes
+        assert min(e["start"] for e in results["episodes"]) == 500_000
+    record = tmp_path / "map.jsonl"
+    text = probe.table([str(tmp_path / "p")], str(record))
+    (row,) = [json.loads(line) for line in record.read_text().splitlines()]
+    assert row["task"] == "button-press-topdown-v3" and row["episodes"] == 2 and row["steps"] == 4
+    assert row["earlier"] == {"2": rows[1]["per_task"]["button-press-topdown-v3"]}
+    low, high = row["wilson95"]
+    assert 0 <= low <= row["successes"] / 2 <= high <= 1
+    assert f"| p | button-press-topdown-v3 | 1 | 4 | 64 | {row['successes']}/2 " in text
