@@ -62,31 +62,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def suite_options(pairs: list[str]) -> dict:
-    """`KEY=VALUE` pairs as the suite's options (integers and floats read as numbers)."""
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"--option {pair!r}: write KEY=VALUE, e.g. episode_length=200")
-        try:
-            out[key] = int(value)
-        except ValueError:
-            try:
-                out[key] = float(value)
-            except ValueError:
-                out[key] = value
-    return out
-
-
 def settings(args: argparse.Namespace):
+    from retovla.cli import parse_options
     from retovla.experiment import PRESETS, preset
 
     given = {"episodes_per_task": args.episodes, "steps": args.steps, "image_size": args.image_size}
     given |= {"eval_episodes": args.eval_episodes, "action_noise": args.action_noise}
     given |= {"eval_workers": args.eval_workers}
     if args.option:
-        given["suite_options"] = PRESETS[args.preset].get("suite_options", {}) | suite_options(args.option)
+        given["suite_options"] = PRESETS[args.preset].get("suite_options", {}) | parse_options(args.option)
     overrides = {key: value for key, value in given.items() if value is not None}
     return preset(args.preset, suite=args.suite, tasks=args.tasks, val_episodes=0, **overrides)
 

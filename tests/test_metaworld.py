@@ -259,3 +259,39 @@ def test_gripper_object_distance_is_the_envs_own():
     finally:
         suite.close()
     assert get_suite("toy").gripper_object_distances() is None
+
+
+def test_placement_shift_draws_outside_the_training_box_from_the_same_seeds():
+    for task in ("pick-place-v3", "assembly-v3"):  # assembly: its nut is fixed, its peg (the goal) moves
+        shifted, trained = make_env(task, EnvSettings(shift="placement")), make_env(task, EnvSettings())
+        for seed in range(EVAL_SEED_BASE, EVAL_SEED_BASE + 4):
+            vectors = []
+            for env in (shifted, trained, shifted):
+                env.reset(seed=seed)
+                vectors.append(env._env._last_rand_vec.copy())
+            space = trained._env._random_reset_space
+            assert ((vectors[0] < space.low - 1e-9) | (vectors[0] > space.high + 1e-9)).any()
+            assert ((vectors[1] >= space.low - 1e-9) & (vectors[1] <= space.high + 1e-9)).all()
+            assert np.array_equal(vectors[0], vectors[2])  # the seed decides it, as without a shift
+        shifted.close()
+        trained.close()
+
+
+def test_camera_shift_moves_the_image_not_the_scene():
+    shifted, trained = make_env(MW_TASK, EnvSettings(shift="camera")), make_env(MW_TASK, EnvSettings())
+    (a, _), (b, _) = shifted.reset(seed=EVAL_SEED_BASE), trained.reset(seed=EVAL_SEED_BASE)
+    assert np.array_equal(a["agent_pos"], b["agent_pos"])
+    assert np.array_equal(shifted._env._last_rand_vec, trained._env._last_rand_vec)
+    changed = np.abs(a["pixels"].astype(int) - b["pixels"].astype(int)).max(axis=-1) > 30
+    assert 0.05 < changed.mean() < 0.9  # a few degrees: the view moves, the scene stays in it
+    shifted.close()
+    trained.close()
+
+
+def test_an_unknown_shift_is_refused_with_the_choices():
+    with pytest.raises(ValueError, match="placement, camera"):
+        EnvSettings(shift="lighting")
+    with pytest.raises(ValueError, match="placement, camera"):
+        get_suite("metaworld:spatial-mini").batches(EvalRun(1, shift="lighting"))
+    with pytest.raises(ValueError, match="offers: none"):
+        get_suite("toy").batches(EvalRun(1, shift="placement"))

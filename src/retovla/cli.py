@@ -20,10 +20,11 @@ def _suite(args: argparse.Namespace):
     """The suite `--suite` names, with `--tasks` and `--option KEY=VALUE` (the suite's own settings)."""
     from .suites import get_suite
 
-    return get_suite(args.suite, _options(args.option), args.tasks)
+    return get_suite(args.suite, parse_options(args.option), args.tasks)
 
 
-def _options(pairs: list[str] | None) -> dict:
+def parse_options(pairs: list[str] | None) -> dict:
+    """`--option KEY=VALUE` pairs as a suite's options (true/false, comma lists and integers read as such)."""
     options = {}
     for pair in pairs or []:
         key, sep, value = pair.partition("=")
@@ -64,7 +65,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     run = EvalRun(
         args.episodes, args.start, args.episode_length, args.image_size, args.batch_size, args.videos, videos_dir
     )
-    run = dataclasses.replace(run, progress="batches", split=args.split)
+    run = dataclasses.replace(run, progress="batches", split=args.split, shift=args.shift)
     results = evaluate_checkpoint(suite, source, run, args.workers, parse_shard(args.shard))
     save_results(results, args.out)
     print(results_table(summarize_tasks(results["episodes"])))
@@ -138,7 +139,7 @@ def _run(args: argparse.Namespace) -> None:
         if value is not None
     }
     if args.option:
-        overrides["suite_options"] = {**PRESETS[args.preset].get("suite_options", {}), **_options(args.option)}
+        overrides["suite_options"] = {**PRESETS[args.preset].get("suite_options", {}), **parse_options(args.option)}
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
     if args.registers is not None:
@@ -150,6 +151,8 @@ def _run(args: argparse.Namespace) -> None:
         from .arms import parse_gates
 
         overrides["gates"] = parse_gates(args.gates)
+    if args.shifts is not None:
+        overrides["shifts"] = tuple(part.strip() for part in args.shifts.split(",") if part.strip())
     settings = preset(args.preset, **overrides)
     command = "retovla " + shlex.join(args.argv)
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
@@ -160,7 +163,18 @@ def _run(args: argparse.Namespace) -> None:
 def _demo(args: argparse.Namespace) -> None:
     """`retovla demo` is `retovla run --preset demo --out runs/demo`."""
     args.preset = "demo"
-    for name in ("suite", "tasks", "option", "seeds", "registers", "gates", "device", "gpus", "train_threads"):
+    for name in (
+        "suite",
+        "tasks",
+        "option",
+        "seeds",
+        "registers",
+        "gates",
+        "shifts",
+        "device",
+        "gpus",
+        "train_threads",
+    ):
         setattr(args, name, None)
     _run(args)
 
@@ -283,6 +297,14 @@ def _add_run(sub) -> None:
         "with K=0. Arms are named k2 (scalar: the names of a run without --gates) and k2_logit, k2_query "
         "(default: scalar only)",
     )
+    p.add_argument(
+        "--shifts",
+        default=None,
+        metavar="SHIFT[,SHIFT...]",
+        help="also evaluate the last and best checkpoints away from the training distribution, on the same test "
+        "starts: Meta-World placement (objects outside the training range), camera (cameras orbited 5 degrees); "
+        "default: the preset's (none)",
+    )
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
     p.add_argument(
         "--gpus",
@@ -352,6 +374,12 @@ def _add_evaluate(sub) -> None:
         default="test",
         help="test: the held-out starts reports use (default); validation: the range for choosing a checkpoint "
         "(Meta-World seeds 500000 + i, LIBERO random placements, toy 5000 + i), never a test or training start",
+    )
+    p.add_argument(
+        "--shift",
+        default=None,
+        help="evaluate away from the training distribution, on the same starts: Meta-World placement (objects "
+        "outside the training range) or camera (cameras orbited 5 degrees); default: none",
     )
     p.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (replanning)")
     p.add_argument("--episode-length", type=int, default=None, help="step limit per episode (default: the suite's)")

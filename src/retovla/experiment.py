@@ -63,6 +63,9 @@ class ExperimentSettings:
     eval_episode_length: int | None = None  # None: the suite's own
     eval_workers: int | None = None  # evaluation processes (None: one per core); the episodes do not depend on it
     val_episodes: int = 5  # validation episodes per task for every saved checkpoint (0: evaluate `last` only)
+    # the suite's shifts (Suite.shifts: e.g. Meta-World placement, camera) the last and the best checkpoint are
+    # also evaluated under, on the same test starts: generalisation beyond the training distribution
+    shifts: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0,)
     registers: tuple[int, ...] = (0, 2)
     # gate modes to compare (retovla.arms): each K > 0 trained once per mode, K = 0 once; None: one arm per K
@@ -94,8 +97,8 @@ class ExperimentSettings:
     def data(self) -> DataBudget:
         return DataBudget(self.episodes_per_task, self.image_size, self.action_noise)
 
-    def eval_run(self, progress: str | None = None) -> EvalRun:
-        return EvalRun(self.eval_episodes, episode_length=self.eval_episode_length, progress=progress)
+    def eval_run(self, progress: str | None = None, shift: str | None = None) -> EvalRun:
+        return EvalRun(self.eval_episodes, episode_length=self.eval_episode_length, progress=progress, shift=shift)
 
     def arms(self) -> list[Arm]:
         """Every arm the job trains per seed (`retovla.arms.plan_arms`), the settings checked."""
@@ -203,8 +206,10 @@ def preset(name: str, **overrides) -> ExperimentSettings:
     if name not in PRESETS:
         raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(PRESETS)}.")
     s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
-    s.make_suite()  # an unknown suite, task or option fails here, before anything runs
+    suite = s.make_suite()  # an unknown suite, task or option fails here, before anything runs
     s.arms()  # and so do unknown gate modes
+    for shift in s.shifts:  # and shifts the suite does not offer
+        suite.batches(s.eval_run(shift=shift))
     return s
 
 
@@ -350,6 +355,8 @@ def evaluate_run(
     spec = {"checkpoint": checkpoint, "trained": record["command"], "episodes": run.episodes, "split": run.split}
     spec.update(n_action_steps=s.n_action_steps, episode_length=s.eval_episode_length, suite=suite.spec)
     spec["noise"] = "seeded per batch"  # the grid of `Suite.batches` (results before it seeded per task)
+    if run.shift is not None:  # only then: the files of before keep their spec
+        spec["shift"] = run.shift
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if same_spec(cached.get("spec", {}), spec):
@@ -382,7 +389,8 @@ def evaluate_policy(
     pool=None,
 ) -> dict:
     """The last checkpoint on the test split; with `val_episodes`, every saved checkpoint on the validation
-    split and the best of them (`checkpoints.best_step`) on the test split too; in `pool` when given."""
+    split and the best of them (`checkpoints.best_step`) on the test split too; each of those under every shift
+    of `s.shifts` on the test starts (entry["shifts"][shift] = {"last": .., "best": ..}); in `pool` when given."""
     from .checkpoints import best_step
 
     arm = Arm(k, gate)
@@ -391,7 +399,7 @@ def evaluate_policy(
     entry = {"seed": seed, "k": k, "gate": gate, "train": record}
     entry["eval"] = evaluate_run(s, suite, record["checkpoint"], record, folder / f"{stem}.json", test, fresh, pool)
     if not s.val_episodes:
-        return entry
+        return entry | _shifted(s, suite, record, {"last": record["checkpoint"]}, folder, stem, name, fresh, pool)
     saved = {int(step): model for step, model in record["saved"].items()}  # recorded: the files may be gone
     val = replace(test, episodes=s.val_episodes, split="validation", progress=f"validation {name}")
     validation = {
@@ -404,7 +412,26 @@ def evaluate_policy(
     best_eval = entry["eval"]
     if best != last:
         best_eval = evaluate_run(s, suite, str(saved[best]), record, folder / f"{stem}_best.json", test, fresh, pool)
-    return entry | {"validation": validation, "best": {"step": best, "last_step": last, "eval": best_eval}}
+    entry |= {"validation": validation, "best": {"step": best, "last_step": last, "eval": best_eval}}
+    models = {"last": record["checkpoint"], "best": str(saved[best]) if best != last else None}
+    return entry | _shifted(s, suite, record, models, folder, stem, name, fresh, pool)
+
+
+def _shifted(s, suite, record, models: dict, folder: Path, stem: str, name: str, fresh: bool, pool) -> dict:
+    """{"shifts": {shift: {"last": result, "best": result}}} of the checkpoints `models` ({"last": folder,
+    "best": folder or None when it is the last}) on the test starts under each of `s.shifts`; {} without any."""
+    if not s.shifts:
+        return {}
+    out = {}
+    for shift in s.shifts:
+        run = s.eval_run(progress=f"eval {name} {shift} shift", shift=shift)
+        last = evaluate_run(s, suite, models["last"], record, folder / f"{stem}_{shift}.json", run, fresh, pool)
+        best = last
+        if models.get("best"):
+            path = folder / f"{stem}_best_{shift}.json"
+            best = evaluate_run(s, suite, models["best"], record, path, run, fresh, pool)
+        out[shift] = {"last": last, "best": best}
+    return {"shifts": out}
 
 
 def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, command: str = "") -> Path:

@@ -493,6 +493,32 @@ def _checkpoint_section(
     return lines
 
 
+def _shift_sections(s, suite, runs: list[dict], base_k: int, arms: list[Arm], summary: dict) -> list[str]:
+    """Per shift of `s.shifts` (`Suite.shifts`): the comparisons of the last checkpoints, and of the best on
+    validation where a policy's best is not its last, on the same test starts under that shift."""
+    lines, tasks = [], suite.tasks()
+    summary["comparisons_shifted"] = {}
+    for shift in s.shifts:
+        lines += [
+            f"## Away from the training distribution: the `{shift}` shift",
+            "",
+            f"{suite.shifts[shift]}; the same test starts, checkpoints and policies as above.",
+            "",
+        ]
+        summary["comparisons_shifted"][shift] = {}
+        for which in ("last", "best"):
+            shifted = [{**r, "eval": r["shifts"][shift][which]} for r in runs]
+            if which == "best" and all("best" not in r or r["best"]["step"] == r["best"]["last_step"] for r in runs):
+                continue
+            for arm in arms:
+                cmp = compare(shifted, tasks, base_k, arm.k, arm.gate)
+                summary["comparisons_shifted"][shift].setdefault(which, {})[arm.key] = cmp
+                title = "last checkpoints" if which == "last" else "best on validation"
+                lines += [f"### `{shift}`: SmolVLA vs {arm.label}, {title}", "", *table_markdown(cmp, tasks, arm.label)]
+                lines += ["", *_verdict_lines(cmp, base_k, arm), ""]
+    return lines
+
+
 def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
     """The loss and gate plots, and sigmoid(g) at every saved checkpoint."""
     lines = []
@@ -570,6 +596,7 @@ def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, comman
     if len(others) > 1:
         lines += ablation_section(comparisons, suite.tasks(), folder)
     lines += _checkpoint_section(suite, runs, base_k, others, folder, summary)
+    lines += _shift_sections(s, suite, runs, base_k, others, summary)
     lines += _training_section(s, runs, folder)
     lines += _paper_scale_lines(s, suite)
     lines += _write_files(s, runs, folder, command, data, summary)

@@ -11,6 +11,8 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
   Suite.gripper_object_distances()            optional: gripper-to-object distance per env now (default None)
   Suite.gpu_target()                          optional: the paper-scale GPU comparison's data and evaluation
                                               (`retovla recipe`; default None: the suite has none)
+  Suite.shifts                                optional: named evaluation conditions off the training
+                                              distribution (`EvalRun.shift`; default none)
   Suite.paper_data                            the paper's side of the report's data row (default: LIBERO's)
   Suite.paper_evaluation                      the paper's side of its evaluation row (default: LIBERO's)
 
@@ -34,7 +36,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 if TYPE_CHECKING:
     from ..recipe import GpuTarget
@@ -58,7 +60,8 @@ class EvalRun:
     the split's range), the step limit and image size (None: the suite's own / the checkpoint's), envs
     stepped together, videos per task (where the suite records them), a progress-bar label, and the split:
     "test" (the held-out starts every report's numbers use) or "validation" (another held-out range, for
-    choosing a checkpoint; it never meets the test or training starts)."""
+    choosing a checkpoint; it never meets the test or training starts); and `shift`, one of the suite's
+    `shifts` (None: the training distribution), on the same starts."""
 
     episodes: int = 10
     start: int | None = None
@@ -69,6 +72,7 @@ class EvalRun:
     videos_dir: str | None = None
     progress: str | None = None
     split: str = "test"
+    shift: str | None = None
 
     def __post_init__(self):
         if self.split not in ("test", "validation"):
@@ -137,6 +141,8 @@ class Suite(ABC):
     #: the first start id of the held-out test range and of the validation range (EvalRun.start = None)
     eval_start: int = 0
     validation_start: int = 0
+    #: evaluation conditions away from the training distribution (`EvalRun.shift`): name -> what changes
+    shifts: ClassVar[dict[str, str]] = {}
     #: what the paper trained and evaluated on, for the report's "Distance to the paper's scale" (the paper's
     #: benchmark, LIBERO, unless the suite reproduces another of its experiments)
     paper_data: str = (
@@ -178,6 +184,9 @@ class Suite(ABC):
 
     def batches(self, run: EvalRun) -> list[Batch]:
         """The evaluation grid, task by task: `run.episodes` episodes per task in batches of `run.batch_size`."""
+        if run.shift is not None and run.shift not in self.shifts:
+            offered = ", ".join(self.shifts) or "none"
+            raise ValueError(f"The {self.name} suite has no shift {run.shift!r}; it offers: {offered}.")
         first, last = self.first_start(run), self.first_start(run) + run.episodes
         size = max(1, run.batch_size)
         return [Batch(t, s, min(size, last - s)) for t in self.tasks() for s in range(first, last, size)]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
-from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
+from .env import EVAL_SEED_BASE, SHIFTS, VALIDATION_SEED_BASE
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class MetaWorldSuite(Suite):
     Options = MetaWorldOptions
     eval_start = EVAL_SEED_BASE
     validation_start = VALIDATION_SEED_BASE
+    shifts = SHIFTS
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         from .env import suite_tasks
@@ -44,10 +45,11 @@ class MetaWorldSuite(Suite):
     def tasks(self) -> list[str]:
         return list(self._tasks)
 
-    def env_settings(self, image_size: int, episode_length: int | None = None):
+    def env_settings(self, image_size: int, episode_length: int | None = None, shift: str | None = None):
         from .env import EnvSettings
 
-        return EnvSettings(self.options.cameras, image_size, episode_length or self.options.episode_length)
+        horizon = episode_length or self.options.episode_length
+        return EnvSettings(self.options.cameras, image_size, horizon, shift=shift)
 
     def build_data(self, root: Path, data: DataBudget) -> dict:
         from .demos import generate_dataset
@@ -67,8 +69,8 @@ class MetaWorldSuite(Suite):
 
         horizon = run.episode_length or self.options.episode_length
         if isinstance(policy, ScriptedExpertPolicy):  # it has no image features: render as the options say
-            return self.env_settings(run.image_size or 64, horizon)
-        return settings_for_policy(policy, horizon)
+            return self.env_settings(run.image_size or 64, horizon, run.shift)
+        return settings_for_policy(policy, horizon, run.shift)
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task (kept open for the next batch of that size)."""

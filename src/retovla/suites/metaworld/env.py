@@ -27,6 +27,16 @@ EVAL_SEED_BASE = 1_000_000
 FLIPS: dict[str, tuple[int, ...]] = {"corner2": (0, 1)}
 CAMERAS = ("corner2", "topview")
 
+#: Evaluation conditions away from the training distribution (`EvalRun.shift`; the demonstrations never use one).
+SHIFTS: dict[str, str] = {
+    "placement": "object placements outside the training range: Meta-World's reset box (the positions of the "
+    "task's objects and goal) widened 1.5x about its centre, draws inside the training box rejected",
+    "camera": "every camera orbited 5 degrees about the vertical through the table's centre (0, 0.6, 0)",
+}
+PLACEMENT_WIDENING = 1.5
+CAMERA_ORBIT_DEG = 5.0
+ORBIT_PIVOT = (0.0, 0.6, 0.0)
+
 #: Named task suites (frames and what decides success in each task: docs/benchmark.md).
 #: "spatial": object placement varies per episode and the object that decides success is plainly
 #: visible in corner2 and topview at 64 px. "spatial-96" adds tasks whose goal is a marker of 1 px at
@@ -76,6 +86,11 @@ class EnvSettings:
     image_size: int = 64
     episode_length: int = 200
     fast_render: bool = True  # shadows and multisampling off (about 6x faster, same scene)
+    shift: str | None = None  # one of SHIFTS: an evaluation away from the training distribution
+
+    def __post_init__(self):
+        if self.shift is not None and self.shift not in SHIFTS:
+            raise ValueError(f"Unknown Meta-World shift {self.shift!r}; choose one of {', '.join(SHIFTS)}.")
 
 
 @functools.cache
@@ -104,7 +119,9 @@ class _FastRendering:
         image_size: int = 64,
         episode_length: int = 200,
         fast_render: bool = True,
+        shift: str | None = None,
     ):
+        EnvSettings(shift=shift)  # an unknown shift fails here
         unknown = [c for c in cameras if c not in CAMERAS]
         if not 1 <= len(cameras) <= 2 or unknown:
             raise ValueError(f"cameras must be one or two of {CAMERAS}; got {cameras}.")
@@ -118,6 +135,7 @@ class _FastRendering:
         self.cameras = tuple(cameras)
         self.image_size = image_size
         self.fast_render = fast_render
+        self.shift = shift
         self._max_episode_steps = episode_length
         self.last_raw_obs: np.ndarray | None = None
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
@@ -138,6 +156,11 @@ class _FastRendering:
         import mujoco
 
         self._camera_ids = {c: mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras}
+        if self.shift == "placement":
+            self._env._get_state_rand_vec = functools.partial(placements_outside, self._env, PLACEMENT_WIDENING)
+        elif self.shift == "camera":
+            for camera_id in self._camera_ids.values():
+                orbit_camera(self._env.model, camera_id, CAMERA_ORBIT_DEG, ORBIT_PIVOT)
 
     def _render_camera(self, camera: str) -> np.ndarray:
         self._env.mujoco_renderer.camera_id = self._camera_ids[camera]
@@ -169,6 +192,36 @@ class _FastRendering:
         return np.clip(self.expert_policy.get_action(self.last_raw_obs), -1.0, 1.0).astype(np.float32)
 
 
+def placements_outside(env, widening: float) -> np.ndarray:
+    """Meta-World's reset vector (`_get_state_rand_vec`: the object's position, then the goal's or a second
+    object's, as the task defines it) drawn with the env's seeded RNG from its reset box widened `widening`
+    times about the centre, redrawn until some coordinate lies outside the training box."""
+    space = env._random_reset_space
+    centre, half = (space.high + space.low) / 2, (space.high - space.low) / 2
+    if not (half > 0).any():
+        raise ValueError(f"{type(env).__name__} places everything at fixed positions: it has no placement shift.")
+    while True:
+        vec = env.np_random.uniform(centre - widening * half, centre + widening * half)
+        if ((vec < space.low) | (vec > space.high)).any():
+            env._last_rand_vec = vec
+            return vec
+
+
+def orbit_camera(model, camera_id: int, degrees: float, pivot: tuple[float, float, float]) -> None:
+    """Turn a fixed camera about the vertical axis through `pivot`: its position and its orientation (x' = R x)."""
+    import mujoco
+
+    half = np.deg2rad(degrees) / 2
+    turn = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])  # the rotation about z, as MuJoCo's (w, x, y, z)
+    rotation = np.zeros(9)
+    mujoco.mju_quat2Mat(rotation, turn)
+    centre = np.asarray(pivot)
+    model.cam_pos[camera_id] = rotation.reshape(3, 3) @ (model.cam_pos[camera_id] - centre) + centre
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, turn, model.cam_quat[camera_id].copy())
+    model.cam_quat[camera_id] = quat
+
+
 def make_env(task: str, settings: EnvSettings):
     """A `FastMetaworldEnv` of `task` rendering as `settings` say."""
     return fast_env_class()(
@@ -177,4 +230,5 @@ def make_env(task: str, settings: EnvSettings):
         image_size=settings.image_size,
         episode_length=settings.episode_length,
         fast_render=settings.fast_render,
+        shift=settings.shift,
     )

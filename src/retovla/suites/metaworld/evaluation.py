@@ -25,8 +25,9 @@ class ScriptedExpertPolicy(ExpertPolicy):
     name = "metaworld_scripted_expert"
 
 
-def settings_for_policy(policy, episode_length: int = 200) -> EnvSettings:
-    """The env settings a checkpoint was trained for, read off its image features (keys and size)."""
+def settings_for_policy(policy, episode_length: int = 200, shift: str | None = None) -> EnvSettings:
+    """The env settings a checkpoint was trained for, read off its image features (keys and size), under
+    `shift` (env.SHIFTS) when given."""
     features = policy.config.image_features
     keys = [k for k in features if "empty_camera" not in k]
     if keys == ["observation.image"]:
@@ -36,7 +37,7 @@ def settings_for_policy(policy, episode_length: int = 200) -> EnvSettings:
     sizes = {features[k].shape[-1] for k in keys}
     if len(sizes) != 1:
         raise ValueError(f"the policy's cameras have different sizes {sizes}; the benchmark renders one size.")
-    return EnvSettings(cameras=cameras, image_size=sizes.pop(), episode_length=episode_length)
+    return EnvSettings(cameras=cameras, image_size=sizes.pop(), episode_length=episode_length, shift=shift)
 
 
 def vector_env(task: str, count: int, settings: EnvSettings):
@@ -52,5 +53,6 @@ def vector_env(task: str, count: int, settings: EnvSettings):
         image_size=settings.image_size,
         episode_length=settings.episode_length,
         fast_render=settings.fast_render,
+        shift=settings.shift or "",
     )
     return lerobot_vector_env(config.sim_settings(), count, task, 0)

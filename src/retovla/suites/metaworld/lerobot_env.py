@@ -43,6 +43,7 @@ class MetaWorldEnvConfig(EnvConfig):
     image_size: int = 64
     episode_length: int = 150
     fast_render: bool = True
+    shift: str = ""  # an evaluation away from the training distribution (env.SHIFTS: placement, camera)
 
     def __post_init__(self):
         cameras = parse_cameras(self.cameras, CAMERAS, most=2)
@@ -50,6 +51,7 @@ class MetaWorldEnvConfig(EnvConfig):
             raise ValueError(
                 f"image_size must be >= 8 and episode_length >= 1; got {self.image_size}, {self.episode_length}."
             )
+        self.settings()  # an unknown shift fails here
         image = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -67,6 +69,7 @@ class MetaWorldEnvConfig(EnvConfig):
             image_size=self.image_size,
             episode_length=self.episode_length,
             fast_render=self.fast_render,
+            shift=self.shift or None,
         )
 
     @property
