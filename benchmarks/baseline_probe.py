@@ -5,7 +5,7 @@ difficulty map built from such probes (issue 34).
         --eval-episodes 10 --horizons 5,1,10 --out runs/probe_pick
     .venv/bin/python benchmarks/baseline_probe.py --suite metaworld:pick-place-v3,peg-insert-side-v3 \\
         --option episode_length=200 --episodes 20 --steps 10000 --split validation --eval-episodes 20 \\
-        --earlier-episodes 10 --eval-workers 1 --out runs/map/mw-precision-64px
+        --earlier-episodes 10 --eval-workers 1 --batch-size 10 --out runs/map/mw-precision-64px
     .venv/bin/python benchmarks/baseline_probe.py --table runs/map/* --record docs/results/difficulty_map.jsonl
 
 Before a comparison is worth its hours, its baseline has to get off zero: this trains K=0 once
@@ -50,6 +50,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--split", choices=("test", "validation"), default="test", help="the starts evaluated on")
     p.add_argument("--earlier-episodes", type=int, default=0, help="episodes per task of the middle checkpoint")
     p.add_argument("--eval-workers", type=int, default=None, help="evaluation processes (default: the preset's)")
+    p.add_argument("--batch-size", type=int, default=1, help="envs stepped together, one policy call for all")
+    p.add_argument(
+        "--batch-size", type=int, default=1, help="envs stepped together, one policy call for all (default 1)"
+    )
     p.add_argument(
         "--horizons", default=None, help="n_action_steps values to evaluate, e.g. 5,1,10 (default: the preset's)"
     )
@@ -113,6 +117,7 @@ def probe(args: argparse.Namespace) -> list[dict]:
     for step, horizon, episodes in plan:
         at = replace(s, n_action_steps=horizon)
         run = replace(at.eval_run(f"eval step {step} horizon {horizon}"), episodes=episodes, split=args.split)
+        run = replace(run, batch_size=args.batch_size)
         started = time.perf_counter()
         at_step = None if step == last and args.split == "test" else step  # the names of before for the test split
         path = eval_path(out, args.split, at_step, horizon, s.n_action_steps)
@@ -132,6 +137,7 @@ def probe(args: argparse.Namespace) -> list[dict]:
         )
     budget = {"demos_per_task": s.episodes_per_task, "action_noise": s.action_noise, "steps": s.steps}
     budget |= {"image_size": s.image_size, "batch_size": s.batch_size, "suite_options": s.suite_options}
+    budget |= {"eval_batch_size": args.batch_size}
     summary = {"name": out.name, "budget": budget, "rows": rows, "seconds": seconds, "machine": machine.describe()}
     (out / "probe.json").write_text(json.dumps(summary, indent=2))
     return rows

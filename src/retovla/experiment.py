@@ -357,6 +357,8 @@ def evaluate_run(
     spec["noise"] = "seeded per batch"  # the grid of `Suite.batches` (results before it seeded per task)
     if run.shift is not None:  # only then: the files of before keep their spec
         spec["shift"] = run.shift
+    if run.batch_size != 1:  # the policy's noise is seeded per batch: another batch size, other episodes
+        spec["batch_size"] = run.batch_size
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if same_spec(cached.get("spec", {}), spec):
