@@ -52,9 +52,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-workers", type=int, default=None, help="evaluation processes (default: the preset's)")
     p.add_argument("--batch-size", type=int, default=1, help="envs stepped together, one policy call for all")
     p.add_argument(
-        "--batch-size", type=int, default=1, help="envs stepped together, one policy call for all (default 1)"
-    )
-    p.add_argument(
         "--horizons", default=None, help="n_action_steps values to evaluate, e.g. 5,1,10 (default: the preset's)"
     )
     p.add_argument("--out", help="the probe's folder (finished phases in it are reused)")
