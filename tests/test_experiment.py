@@ -327,22 +327,25 @@ def test_training_runs_share_the_cores_only_on_cpu():
 
 
 def test_shifts_evaluate_the_same_checkpoints_on_the_same_starts_off_distribution(minimal_run):
+    """And an evaluation batch size other than 1 is an evaluation of its own (its spec names it)."""
     settings, out, _ = minimal_run
     trained = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
-    tested = {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("*.json")}
-    report = run_experiment(replace(settings, shifts=("camera",)), out)
+    report = run_experiment(replace(settings, shifts=("camera",), eval_batch_size=2), out)
     assert {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")} == trained
-    assert all(p.stat().st_mtime_ns == t for p, t in tested.items())  # nothing of before redone
     for arm in ("k0", "k2"):
         shifted = json.loads((out / "eval" / "seed0" / f"{arm}_camera.json").read_text())
         plain = json.loads((out / "eval" / "seed0" / f"{arm}.json").read_text())
         assert shifted["spec"]["shift"] == "camera" and shifted["protocol"]["shift"] == "camera"
+        assert "shift" not in plain["spec"] and plain["protocol"]["shift"] is None
+        assert shifted["spec"]["batch_size"] == plain["spec"]["batch_size"] == 2
         assert [(e["task"], e["start"]) for e in shifted["episodes"]] == [
             (e["task"], e["start"]) for e in plain["episodes"]
         ]
     text = report.read_text()
     assert "## Away from the training distribution: the `camera` shift" in text
     assert "### `camera`: SmolVLA vs RetoVLA (K=2), last checkpoints" in text
+    assert "episodes run 2 envs at a time" in text
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert summary["comparisons_shifted"]["camera"]["last"]["2"]["rows"]["overall"]["n"] == 2
-    run_experiment(settings, out)  # the module's report as the other tests read it
+    run_experiment(settings, out)  # the module's evaluations and report as the other tests read them
+    assert "batch_size" not in json.loads((out / "eval" / "seed0" / "k0.json").read_text())["spec"]

@@ -62,6 +62,9 @@ class ExperimentSettings:
     eval_episodes: int = 10  # held-out episodes per task
     eval_episode_length: int | None = None  # None: the suite's own
     eval_workers: int | None = None  # evaluation processes (None: one per core); the episodes do not depend on it
+    # envs stepped together in one process, one policy call for all (EvalRun.batch_size); the policy's noise is
+    # seeded per batch, so the episodes depend on it (recorded in each evaluation's spec when it is not 1)
+    eval_batch_size: int = 1
     val_episodes: int = 5  # validation episodes per task for every saved checkpoint (0: evaluate `last` only)
     # the suite's shifts (Suite.shifts: e.g. Meta-World placement, camera) the last and the best checkpoint are
     # also evaluated under, on the same test starts: generalisation beyond the training distribution
@@ -98,7 +101,13 @@ class ExperimentSettings:
         return DataBudget(self.episodes_per_task, self.image_size, self.action_noise)
 
     def eval_run(self, progress: str | None = None, shift: str | None = None) -> EvalRun:
-        return EvalRun(self.eval_episodes, episode_length=self.eval_episode_length, progress=progress, shift=shift)
+        return EvalRun(
+            self.eval_episodes,
+            episode_length=self.eval_episode_length,
+            batch_size=self.eval_batch_size,
+            progress=progress,
+            shift=shift,
+        )
 
     def arms(self) -> list[Arm]:
         """Every arm the job trains per seed (`retovla.arms.plan_arms`), the settings checked."""

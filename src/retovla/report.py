@@ -344,7 +344,13 @@ def _setup_lines(s, suite) -> list[str]:
         f"# {title}",
         "",
         f"{data}; {s.steps} training steps, batch {s.batch_size}; {evaluation}; training seed(s) "
-        f"{', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every {s.n_action_steps} actions.",
+        f"{', '.join(map(str, s.seeds))}; chunk {s.chunk_size}, replanning every {s.n_action_steps} actions"
+        + (
+            f"; episodes run {s.eval_batch_size} envs at a time (one policy call for the batch, its sampling noise "
+            "seeded with the batch's first start)."
+            if s.eval_batch_size != 1
+            else "."
+        ),
     ]
 
 
