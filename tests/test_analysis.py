@@ -1,5 +1,7 @@
 """The paper's analytical metrics on cases with known answers (issue 6, first part: capture and metrics)."""
 
+import json
+
 import pytest
 import torch
 
@@ -247,6 +249,7 @@ def test_delta_image_mass_per_episode():
         return {
             "masses": {**mean, "layers": {3: mean}},
             "per_frame": {"M_img": m_img, "M_img_renorm": m_img},
+            "per_frame_layers": {3: {"M_img": m_img, "M_img_renorm": m_img}},
             "maps": maps,
             "maps_renorm": maps,
         }
@@ -258,6 +261,10 @@ def test_delta_image_mass_per_episode():
     assert [e["delta_M_img"] for e in c["per_episode"]] == pytest.approx([0.075, 0.0, 0.1])
     assert c["episodes_positive"] == 2 and c["delta_M_img"] == pytest.approx(0.05)
     assert c["layers"][3] == pytest.approx(0.05) and 0 < c["wilcoxon_p"] <= 1
+    # one layer: its own episode test is the overall one
+    t = c["layer_tests"][3]
+    assert t["delta_M_img"] == c["layers"][3] and t["wilcoxon_p"] == c["wilcoxon_p"]
+    assert t["per_episode"] == c["per_episode"] and t["episodes_positive"] == 2
 
 
 def test_action_delta_ignores_the_untrained_action_rows(tiny_vlm, monkeypatch):
@@ -288,7 +295,13 @@ def test_action_delta_ignores_the_untrained_action_rows(tiny_vlm, monkeypatch):
 def _constructed(image: list[float], registers: list[float], k: int) -> dict:
     """Analysis result of frames with a constructed attention pattern: per frame, 4 image keys share
     `image`, 2 other keys share 1 - image - registers, k register keys share `registers`."""
-    from retovla.analysis.attention import attention_masses, attention_record, patch_attention, sample_masses
+    from retovla.analysis.attention import (
+        attention_masses,
+        attention_record,
+        patch_attention,
+        sample_layer_masses,
+        sample_masses,
+    )
     from retovla.analysis.maps import mean_maps
 
     rows = []
@@ -299,9 +312,11 @@ def _constructed(image: list[float], registers: list[float], k: int) -> dict:
     record = attention_record(3, alpha, k, torch.tensor([0, 0, 0, 0, -1, -1]))
     maps = {c: mean_maps({"cam": patch_attention([record], c)[0]}) for c in (False, True)}
     per_frame = {name: v.tolist() for name, v in sample_masses([record]).items()}
+    per_layer = {layer: {n: v.tolist() for n, v in m.items()} for layer, m in sample_layer_masses([record]).items()}
     return {
         "masses": attention_masses([record]),
         "per_frame": per_frame,
+        "per_frame_layers": per_layer,
         "maps": maps[False],
         "maps_renorm": maps[True],
     }
@@ -327,13 +342,13 @@ def test_renormalised_image_mass_separates_the_softmax_share():
     # every patch loses raw attention, none loses renormalised attention
     assert all(d < 0 for d in c["maps"]["cam"]["difference"])
     assert c["maps_renorm"]["cam"]["difference"] == pytest.approx([0.0] * 4, abs=1e-6)
-    assert "does not support the paper's reading" in reading(c)
+    assert "does not support the paper's reading" in reading(c, [3])
 
     taken = _constructed([i * (1 - r) - 0.05 for i, r in zip(image, reg, strict=True)], reg, k=2)
     c = compare_with_baseline(taken, base, episode_index=list(range(6)))
     assert c["renorm"]["episodes_positive"] == 6 and c["renorm"]["wilcoxon_p"] < 0.05
     assert 0 < c["renorm"]["delta_M_img"] < c["delta_M_img"]
-    assert "which is what the paper's reading needs" in reading(c)
+    assert "which is what the paper's reading needs" in reading(c, [3])
 
 
 def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
@@ -353,6 +368,13 @@ def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
     text = write_analysis_report(result, plot_analysis(result, tmp_path), tmp_path).read_text()
     assert "mean over t ∈ {0.8}" in text and "Which supports the paper's reading" in text
     assert "Renormalised ΔM_img" in text and f"the {ACTION_DIM} action dimensions" in text
+    # register_layers "last": the reading judges layer 3 on its own episode test, beside layer 1 without registers
+    assert set(result["per_frame_layers"]) == {1, 3} and set(c["renorm"]["layer_tests"]) == {1, 3}
+    assert "Where the registers enter, the renormalised ΔM_img per layer is layer 3: " in text
+    assert "(K = 0, so its two image masses agree)" in text
+    assert "A closed gate is not the baseline." in text  # the scalar gate: M_reg > 0 closed
+    saved = json.loads(json.dumps(result))  # analysis.json: the layers' keys become strings
+    assert set(saved["comparison"]["renorm"]["layer_tests"]) == {"1", "3"} and "3" in saved["per_frame_layers"]
 
 
 class _StepSuite:
@@ -476,20 +498,160 @@ def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
     text = write_analysis_report(result, paths, tmp_path).read_text()
     assert "## Register gate along episodes" in text and "Spearman's rho of the gate against the distance" in text
     assert "![gate vs distance](gate_vs_distance.png)" in text
+    # the query gate closed is a bias of -inf: no register mass, the actions without registers
+    assert result["closed_gate"]["M_reg"] == 0.0
+    assert "A closed gate is the same as removing the registers." in text and "not the baseline" not in text
 
 
-def test_reading_warns_when_the_overall_sign_is_not_the_injected_layers():
-    """A renormalised Delta M_img positive overall only through a layer without registers is not the registers'
-    doing (the default job's analysis: +0.0011 overall, +0.0026 at layer 1, -0.0005 at the injected layer 3)."""
+def _comparison(layer1: float, layer3: float, p3: float | None = 1e-4, p1: float = 1e-4) -> dict:
+    """A comparison whose renormalised Delta M_img is `layer1` at layer 1 (no registers) and `layer3` at the
+    injected layer 3, each with its own per-episode Wilcoxon p; the layer average significantly positive."""
+
+    def test(delta: float, p: float | None) -> dict:
+        signs = (32, 8) if delta > 0 else (8, 32)
+        return {"delta_M_img": delta, "wilcoxon_p": p, "per_episode": [{}] * 40} | dict(
+            zip(("episodes_positive", "episodes_negative"), signs, strict=True)
+        )
+
+    renorm = {"delta_M_img": (layer1 + layer3) / 2, "layers": {1: layer1, 3: layer3}}
+    renorm |= {"wilcoxon_p": 1e-6, "episodes_positive": 32, "episodes_negative": 8}
+    renorm["layer_tests"] = {1: test(layer1, p1), 3: test(layer3, p3)}
+    return {"delta_M_img": 0.02, "wilcoxon_p": 1e-9, "renorm": renorm}
+
+
+SUPPORTS = "which is what the paper's reading needs"
+NOT_THEIRS = "is not attributable to the registers"
+
+
+def test_reading_supports_only_on_the_injected_layers_own_test():
+    """The reading needs the injected layer's renormalised Delta M_img itself significantly positive per episode."""
     from retovla.analysis.report import reading
 
-    def comparison(layer1: float, layer3: float) -> dict:
-        renorm = {"delta_M_img": (layer1 + layer3) / 2, "layers": {"1": layer1, "3": layer3}}
-        renorm |= {"wilcoxon_p": 1e-6, "episodes_positive": 32, "episodes_negative": 8}
-        return {"delta_M_img": 0.02, "wilcoxon_p": 1e-9, "renorm": renorm}
+    text = reading(_comparison(0.0005, 0.0030), [3])  # the injected layer carries it, layer 1 is smaller
+    assert SUPPORTS in text and NOT_THEIRS not in text
+    assert "layer 3: 0.0030, positive in 32, negative in 8 of 40 episodes, Wilcoxon p = 0.0001: significantly " in text
+    # the same layer average, but layer 3's own test not significant / negative / missing
+    text = reading(_comparison(0.0005, 0.0030, p3=0.3), [3])
+    assert SUPPORTS not in text and "does not support the paper's reading" in text
+    text = reading(_comparison(0.0040, -0.0010), [3])
+    assert SUPPORTS not in text and "contradict the paper's reading" in text
+    text = reading(_comparison(0.0005, 0.0030, p3=None), [3])
+    assert SUPPORTS not in text and "cannot say more" in text
+    old = _comparison(0.0005, 0.0030)
+    del old["renorm"]["layer_tests"]  # an analysis.json from before the per-layer test
+    assert SUPPORTS not in reading(old, [3]) and "no per-layer episode test" in reading(old, [3])
+    assert "no ΔM_img here is the registers' doing" in reading(_comparison(0.0005, 0.0030), [])
 
-    assert "which is what the paper's reading needs" in reading(comparison(0.0026, -0.0005), [3])
-    assert "But not where the registers enter" in reading(comparison(0.0026, -0.0005), [3])
-    assert "-0.0005" in reading(comparison(0.0026, -0.0005), ["3"])
-    assert "But not where the registers enter" not in reading(comparison(0.0026, 0.0004), [3])
-    assert "But not where the registers enter" not in reading(comparison(0.0026, -0.0005))
+
+def test_reading_says_when_a_layer_without_registers_matches_the_injected_one():
+    """The query-gate job: +0.0011 at the injected layer 3 against +0.0015 at layer 1 (no registers), both
+    significant; and the default job's sign flip, +0.0026 at layer 1 against -0.0005 at layer 3."""
+    from retovla.analysis.report import reading
+
+    for layer1, layer3 in ((0.0015, 0.0011), (0.0011, 0.0011), (0.0026, -0.0005)):
+        text = reading(_comparison(layer1, layer3), [3])
+        assert NOT_THEIRS in text and SUPPORTS not in text, (layer1, layer3)
+        assert f"(layer 1: {layer1:.4f}, against {layer3:.4f} at layer 3)" in text
+    assert "do not show the registers taking over" in reading(_comparison(0.0015, 0.0011), [3])
+    for layer1 in (0.0010, 0.0, -0.0020):  # smaller, or no positive effect, at the layer without registers
+        assert NOT_THEIRS not in reading(_comparison(layer1, 0.0011), [3]), layer1
+    # every layer injected: none to compare with; keys as analysis.json has them (strings)
+    both = json.loads(json.dumps(_comparison(0.0015, 0.0011)))
+    assert NOT_THEIRS not in reading(both, ["1", "3"]) and SUPPORTS in reading(both, [1, 3])
+
+
+def _gate_result(closed_m_reg: float, closed_delta: float, removed: float, mode: str) -> dict:
+    return {
+        "time": 0.5,
+        "gate_mode": mode,
+        "masses": {"M_reg": 0.0186},
+        "closed_gate": {"M_reg": closed_m_reg, "M_img": 0.5, "action_delta": closed_delta},
+        "action_delta_by_time": {0.5: {"no_registers": removed}},
+    }
+
+
+def test_closed_gate_sentence_follows_its_numbers():
+    """'differs from removing the registers' only when the closed gate keeps M_reg and its Delta A differs; the
+    query gate's closed M_reg = 0 and Delta A = the one without registers (0.2008) say they coincide."""
+    from retovla.analysis.report import closed_gate_sentence
+
+    differs, same = "therefore differs from removing the registers", "a closed gate is equivalent to no registers"
+    text = closed_gate_sentence(_gate_result(0.031, 0.1500, 0.1620, "scalar"))
+    assert "A closed gate is not the baseline." in text and differs in text and same not in text
+    assert "the register logits are 0, not -inf" in text and "M_reg = 0.0310" in text
+    for delta in (0.2008, 0.2008 * (1 + 1e-8)):  # float round-off is no difference
+        text = closed_gate_sentence(_gate_result(0.0, delta, 0.2008, "query"))
+        assert "A closed gate is the same as removing the registers." in text and same in text
+        assert "not the baseline" not in text and "differs" not in text and "not -inf" not in text
+        assert "equals that of removing the registers (0.2008)" in text
+    # one of the two differs: neither verdict
+    text = closed_gate_sentence(_gate_result(0.0, 0.1500, 0.2008, "logit"))
+    assert "takes no register mass, yet is not removing" in text and same not in text and differs not in text
+    text = closed_gate_sentence(_gate_result(0.031, 0.2008, 0.2008, "scalar"))
+    assert "keeps register mass, yet its ΔA is that without" in text and same not in text and differs not in text
+
+
+def test_baseline_sentence_says_agree_only_when_the_masses_do():
+    from retovla.analysis.report import baseline_sentence
+
+    masses = {"M_img": 0.5881, "M_img_renorm": 0.5881 + 1e-7}
+    agree = "K = 0, so its two image masses agree"
+    assert agree in baseline_sentence({"checkpoint": "b", "registers": 0, "masses": masses})
+    registers = {"checkpoint": "b", "registers": 2, "masses": {"M_img": 0.5773, "M_img_renorm": 0.6001}}
+    assert agree not in baseline_sentence(registers)
+    assert "K = 2: M_img 0.5773, M_img / (1 - M_reg) 0.6001" in baseline_sentence(registers)
+
+
+def test_image_mass_delta_per_layer_episode_test():
+    """Layer 1 carries the whole Delta in every episode, layer 3 none: the layer average is significant, the
+    layer-3 test is not (all 0: untested), layer 1's is."""
+    from retovla.analysis.run import compare_with_baseline
+
+    def result(layer1: list[float], layer3: list[float]) -> dict:
+        masses = {}
+        for layer, values in ((1, layer1), (3, layer3)):
+            m = sum(values) / len(values)
+            masses[layer] = {"M_img": m, "M_img_renorm": m, "M_reg": 0.0}
+        mean = [(a + b) / 2 for a, b in zip(layer1, layer3, strict=True)]
+        overall = {k: (masses[1][k] + masses[3][k]) / 2 for k in ("M_img", "M_img_renorm", "M_reg")}
+        maps = {"cam": {"grid": 1, "mean": [0.5]}}
+        per_layer = {layer: {"M_img": v, "M_img_renorm": v} for layer, v in ((1, layer1), (3, layer3))}
+        return {
+            "masses": {**overall, "layers": masses},
+            "per_frame": {"M_img": mean, "M_img_renorm": mean},
+            "per_frame_layers": per_layer,
+            "maps": maps,
+            "maps_renorm": maps,
+        }
+
+    layer3 = [0.6, 0.5, 0.55, 0.62, 0.58, 0.51, 0.57, 0.53]
+    base = result([0.6] * 8, layer3)
+    reto = result([0.6 - 0.01 * (1 + i % 3) for i in range(8)], layer3)
+    c = compare_with_baseline(reto, base, episode_index=list(range(8)))
+    assert c["wilcoxon_p"] < 0.05 and c["episodes_positive"] == 8
+    one, three = c["layer_tests"][1], c["layer_tests"][3]
+    assert one["wilcoxon_p"] < 0.05 and one["episodes_positive"] == 8
+    assert [e["delta_M_img"] for e in one["per_episode"]] == pytest.approx([0.01 * (1 + i % 3) for i in range(8)])
+    assert three["wilcoxon_p"] is None and three["episodes_positive"] == three["episodes_negative"] == 0
+    assert json.loads(json.dumps(c))["layer_tests"]["3"]["wilcoxon_p"] is None  # what analysis.json holds
+
+
+def test_gate_reading_follows_spearman():
+    """'larger far from the object' only for a significant positive rho, 'opens as the gripper approaches' only
+    for a significant negative one, neither at p >= 0.05 or for a constant gate."""
+    from retovla.analysis.report import _gate_reading
+
+    far, near, none = "the gate is larger far from the object", "the gate opens as the gripper approaches", "no monot"
+    chunks = [{"gate": {"min": 0.35, "max": 0.63}}]
+
+    def said(rho: float | None, p: float | None, constant: bool = False) -> str:
+        v = {"spearman_rho": rho, "spearman_p": p, "chunks": 822}
+        trace = {"mode": "query", "constant": constant, "distance_available": True, "vs_distance": v}
+        return _gate_reading(trace, chunks)
+
+    assert far in said(0.193, 2e-8) and near not in said(0.193, 2e-8)
+    assert near in said(-0.193, 2e-8) and far not in said(-0.193, 2e-8)
+    for text in (said(-0.193, 0.2), said(0.193, 0.05)):
+        assert none in text and far not in text and near not in text
+    for text in (said(None, None), said(None, None, constant=True)):
+        assert far not in text and near not in text

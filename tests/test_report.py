@@ -188,3 +188,41 @@ def test_one_task_and_tiny_runs_say_n_a_and_stay_json():
     text = "\n".join(table_markdown(cmp, ["t"], 2))
     assert "| 33.3% ± n/a [" in text and "3 paired episodes are too few to detect any difference" in text
     json.dumps(cmp, allow_nan=False)
+
+
+def test_detectable_sentence_follows_its_numbers():
+    """'detected at least 4 times in 5' only where the detectable difference is at most the paper's +12%p; the
+    LIBERO changes 'all below' it only where it exceeds +1%p; 'a lower bound' only with too few discordant pairs."""
+    from retovla.report import detectable_sentence
+
+    def row(d: float, n: int = 80, k: int = 20) -> dict:
+        return {"detectable": d, "n": n, "discordant": k}
+
+    text = detectable_sentence(row(0.10))
+    assert "would be detected at least 4 times in 5" in text and "are all below that" in text
+    assert "a lower bound" not in text and "(+12.0%p, Table III)" in text and "(0.0 to +1.0%p, Table II)" in text
+    text = detectable_sentence(row(0.15))
+    assert "would often go unseen" in text and "detected at least" not in text and "are all below that" in text
+    text = detectable_sentence(row(0.008, n=200_000, k=1))  # 1 < 0.008 x 200000 discordant pairs
+    assert "reach it at their largest" in text and "all below" not in text and "a lower bound" in text
+    assert "too few to detect" in detectable_sentence(row(None, n=3, k=0))
+
+
+def test_verdict_says_significant_only_below_alpha():
+    from retovla.arms import Arm
+    from retovla.report import _verdict_lines
+
+    def cmp(p: float, seeds: int = 1) -> dict:
+        mcnemar = {"pvalue": p, "only_first": 3, "only_second": 9}
+        overall = {"n": 80, "base_rate": 0.5, "new_rate": 0.575, "mcnemar": mcnemar}
+        per_seed = {s: {0: 0.5 + 0.01 * s, 2: 0.6} for s in range(seeds)}
+        return {"rows": {"overall": overall}, "per_seed": per_seed}
+
+    assert "it is significant at 0.05" in _verdict_lines(cmp(0.049), 0, Arm(2))[0]
+    for p in (0.05, 0.146):
+        assert "it is not significant at 0.05" in _verdict_lines(cmp(p), 0, Arm(2))[0]
+    assert "difference is +7.5%p" in _verdict_lines(cmp(0.146), 0, Arm(2))[0]
+    assert (
+        len(_verdict_lines(cmp(0.1), 0, Arm(2))) == 1
+        and "Over 2 training seeds" in _verdict_lines(cmp(0.1, seeds=2), 0, Arm(2))[1]
+    )

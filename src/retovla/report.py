@@ -145,12 +145,13 @@ def detectable_sentence(row: dict) -> str:
         else ""
     )
     seen = "would be detected at least 4 times in 5" if d <= PAPER_SIM_GAIN else "would often go unseen"
-    libero = "below" if d > PAPER_LIBERO_MAX else "within"
+    # Table II's changes run from 0 to PAPER_LIBERO_MAX: all below d, or the largest at least d
+    libero = "are all below that" if d > PAPER_LIBERO_MAX else "reach it at their largest"
     return (
         f"Power: the smallest paired difference these {n} episodes detect with 80% power (McNemar, α = 0.05 "
         f"two-sided; Connor 1987's normal approximation with the observed {k} of {n} discordant pairs) is "
-        f"±{100 * d:.1f}%p{floor}. An effect of the paper's simulation size (+12.0%p, Table III) {seen}; its LIBERO "
-        f"changes (0.0 to +1.0%p, Table II) are {libero} that."
+        f"±{100 * d:.1f}%p{floor}. An effect of the paper's simulation size ({100 * PAPER_SIM_GAIN:+.1f}%p, Table "
+        f"III) {seen}; its LIBERO changes (0.0 to {100 * PAPER_LIBERO_MAX:+.1f}%p, Table II) {libero}."
     )
 
 

@@ -149,6 +149,15 @@ def sample_masses(records: list[dict]) -> dict[str, Tensor]:
     return {name: values.mean(0) for name, values in zip(MASSES, stacked, strict=True)}
 
 
+def sample_layer_masses(records: list[dict]) -> dict[int, dict[str, Tensor]]:
+    """`sample_masses` per layer l: {l: {M_reg, M_img, M_rest, M_img_renorm}}, B vectors averaged over that
+    layer's records (flow steps). All records must come from the same batch."""
+    by_layer: dict[int, list[dict]] = defaultdict(list)
+    for r in records:
+        by_layer[r["layer"]].append(r)
+    return {layer: sample_masses(rs) for layer, rs in sorted(by_layer.items())}
+
+
 def patch_attention(records: list[dict], renormalised: bool = False) -> list[Tensor]:
     """Per camera, the attention mass on each of its image patches (B x N_img, row-major patch order),
     averaged over layers and flow steps: the spatial attention map of Fig. 7a-b. Sums over patches to

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+
+from .run import SIGN_TOL  # |Delta M_img| (and a mass) below this counts as 0: float32 round-off
 
 
 def _f(x: float) -> str:
@@ -12,7 +15,7 @@ def _f(x: float) -> str:
 def _gate_section(result: dict) -> list[str]:
     """Gate sweep, noise replacement and closed gate (Fig. 4c-d): Delta A at t = 0.5 and over t."""
     at_t, over = result["action_delta_by_time"][result["time"]], result["action_delta_mean_over_times"]
-    everything, closed, a = at_t["all_dims"], result["closed_gate"], result["action_dims"]
+    everything, a = at_t["all_dims"], result["action_dims"]
     times = ", ".join(f"{t:g}" for t in over["times"])
     rows = [
         (f"ΔA, t = {result['time']:g}", at_t),
@@ -48,26 +51,60 @@ def _gate_section(result: dict) -> list[str]:
             f"| {float(t):g} | {d['velocity_norm']:.3f} | {_f(g[0.0])} | {_f(g[1.0])} | {_f(d['noise'])} | "
             f"{_f(d['no_registers'])} |"
         )
-    lines += [
-        "",
-        f"**A closed gate is not the baseline.** With sigmoid(g) = 0, eq. 2-3 give K_reg = V_reg = 0: the "
-        f"register logits are 0, not -inf, so the registers still take M_reg = {_f(closed['M_reg'])} of the "
-        f"attention (learned gate: {_f(result['masses']['M_reg'])}) and the other weights are renormalised by that "
-        f"much, while adding nothing to the attended values. Its ΔA at t = {result['time']:g} "
-        f"({_f(closed['action_delta'])}) therefore differs from removing the registers ({_f(at_t['no_registers'])}).",
-        "",
-        "![gate sweep](gate_sweep.png)",
-        "",
-    ]
-    return lines
+    return [*lines, "", closed_gate_sentence(result), "", "![gate sweep](gate_sweep.png)", ""]
+
+
+def _same_delta(a: float, b: float) -> bool:
+    """Two Delta A agree up to float round-off (relative 1e-6, absolute 1e-9)."""
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+_CLOSED_HEADS = {  # (the closed gate keeps M_reg > 0, its Delta A equals the one without registers)
+    (True, False): "A closed gate is not the baseline.",
+    (False, True): "A closed gate is the same as removing the registers.",
+    (True, True): "A closed gate keeps register mass, yet its ΔA is that without registers.",
+    (False, False): "A closed gate takes no register mass, yet is not removing the registers.",
+}
+
+
+def closed_gate_sentence(result: dict) -> str:
+    """The closed gate (sigmoid(g) = 0) against removing the registers, from its M_reg and its Delta A at t:
+    'differs' only when both differ from no registers, 'equivalent' only when both coincide."""
+    closed, t, mode = result["closed_gate"], result["time"], result.get("gate_mode", "scalar")
+    removed = result["action_delta_by_time"][t]["no_registers"]
+    keeps, same = closed["M_reg"] > SIGN_TOL, _same_delta(closed["action_delta"], removed)
+    mass = f"M_reg = {_f(closed['M_reg'])} of the attention (learned gate: {_f(result['masses']['M_reg'])})"
+    if mode == "scalar" and keeps:  # eq. 2-3: K_reg = V_reg = 0, so register logits 0, not -inf
+        how = (
+            "With sigmoid(g) = 0, eq. 2-3 give K_reg = V_reg = 0: the register logits are 0, not -inf, so the "
+            f"registers still take {mass} and the other weights are renormalised by that much, while adding "
+            "nothing to the attended values."
+        )
+    else:
+        how = f"Closed, the {mode} gate leaves the registers {mass}."
+    relation = "equals that of" if same else ("therefore differs from" if keeps else "differs from")
+    end = ": on this checkpoint a closed gate is equivalent to no registers." if same and not keeps else "."
+    return (
+        f"**{_CLOSED_HEADS[keeps, same]}** {how} Its ΔA at t = {t:g} ({_f(closed['action_delta'])}) {relation} "
+        f"removing the registers ({_f(removed)}){end}"
+    )
 
 
 def _p(d: dict) -> str:
     return "n/a" if d["wilcoxon_p"] is None else f"{d['wilcoxon_p']:.3g}"
 
 
+def _by_layer(d: dict) -> dict[str, dict]:
+    """The per-layer episode tests of a Delta (`image_mass_delta`'s layer_tests), keyed "l" as in analysis.json."""
+    return {str(layer): t for layer, t in d.get("layer_tests", {}).items()}
+
+
 def _delta_line(name: str, d: dict) -> str:
-    layers = ", ".join(f"{layer}: {_f(v)}" for layer, v in d["layers"].items())
+    tests = _by_layer(d)
+    layers = ", ".join(
+        f"{layer}: {_f(v)}" + (f" (Wilcoxon p = {_p(tests[str(layer)])})" if str(layer) in tests else "")
+        for layer, v in d["layers"].items()
+    )
     return (
         f"{name} = {_f(d['delta_M_img'])} overall; per layer {layers}. Per episode (mean over its frames): positive "
         f"in {d['episodes_positive']}, negative in {d['episodes_negative']} of {len(d['per_episode'])} episodes, "
@@ -85,61 +122,130 @@ def _direction(d: dict, alpha: float = 0.05) -> int | None:
     return 1 if d["delta_M_img"] > 0 else -1
 
 
-def reading(c: dict, injected: list | None = None) -> str:
+SAID = {
+    1: "significantly positive",
+    -1: "significantly negative",
+    0: "not significantly different from 0",
+    None: "untested (under 2 episodes, or all 0)",
+}
+
+
+def reading(c: dict, injected: list) -> str:
     """Which Delta M_img supports the paper's reading (a positive Delta M_img as RetoVLA 'offloading
-    broad background understanding to Register Tokens', appendix), said plainly from the numbers;
-    `injected`: the layers the registers enter, checked against the overall sign."""
-    return _reading(c) + _layer_caveat(c["renorm"], injected or [])
+    broad background understanding to Register Tokens', appendix), said plainly from the numbers: the layer
+    average, then the renormalised Delta at the `injected` layers (where the registers enter) on their own
+    episode tests, against the layers without registers; the verdict follows the injected layers alone."""
+    renorm, injected = c["renorm"], [str(layer) for layer in injected if str(layer) in _layers(c["renorm"])]
+    return " ".join(
+        part
+        for part in (
+            _overall_sentence(c),
+            injected_sentence(renorm, injected),
+            unregistered_sentence(renorm, injected),
+            verdict_sentence(renorm, injected),
+        )
+        if part
+    )
 
 
-def _layer_caveat(renorm: dict, injected: list) -> str:
-    """A warning when the renormalised Delta over all layers has another sign than at the injected layers."""
-    injected = [str(layer) for layer in injected]
-    layers = {str(layer): v for layer, v in renorm["layers"].items()}
-    at = [layers[layer] for layer in injected if layer in layers]
-    if not at or not renorm["delta_M_img"] or (sum(at) > 0) == (renorm["delta_M_img"] > 0):
-        return ""
-    others = ", ".join(f"{layer}: {_f(v)}" for layer, v in layers.items() if layer not in injected)
+def _layers(renorm: dict) -> dict[str, float]:
+    return {str(layer): v for layer, v in renorm["layers"].items()}
+
+
+def _overall_sentence(c: dict) -> str:
+    """The layer average's raw and renormalised Delta M_img on the episode test, and why the raw one is not enough."""
     return (
-        f" **But not where the registers enter:** at layer(s) {', '.join(injected)} the renormalised ΔM_img is "
-        f"{_f(sum(at) / len(at))}, of the other sign; the overall value comes from the layers without registers "
-        f"({others}), where the two checkpoints differ only as two separately trained models do. So these "
-        "checkpoints do not show the registers taking over the image tokens' job (no per-layer episode test)."
+        f"**Which supports the paper's reading.** Over the layer average the raw ΔM_img is {SAID[_direction(c)]} "
+        f"and the renormalised one is {SAID[_direction(c['renorm'])]} (per-episode Wilcoxon, α = 0.05). The raw "
+        "ΔM_img cannot tell the reading from the softmax: K register keys joining the softmax scale every other "
+        "weight by (1 - M_reg), so a raw ΔM_img of M_img(baseline) x M_reg comes with no change in how the expert "
+        "weighs image against language and state keys."
     )
 
 
-def _reading(c: dict) -> str:
-    raw, renorm = _direction(c), _direction(c["renorm"])
-    said = {
-        1: "significantly positive",
-        -1: "significantly negative",
-        0: "not significantly different from 0",
-        None: "untested (under 2 episodes, or all 0)",
-    }
-    text = (
-        f"**Which supports the paper's reading.** The raw ΔM_img is {said[raw]} and the renormalised one is "
-        f"{said[renorm]} (per-episode Wilcoxon, α = 0.05). The raw ΔM_img cannot tell the reading from the "
-        "softmax: K register keys joining the softmax scale every other weight by (1 - M_reg), so a raw ΔM_img "
-        "of M_img(baseline) x M_reg comes with no change in how the expert weighs image against language and state "
-        "keys. "
-    )
-    if renorm == 1:
-        return text + (
-            "The renormalised ΔM_img is positive beyond that: among the non-register keys RetoVLA gives the image "
-            "patches less weight than the baseline does, which is what the paper's reading needs."
+def injected_sentence(renorm: dict, injected: list[str]) -> str:
+    """The renormalised Delta M_img at each injected layer with its own per-episode test ("" without one)."""
+    if not injected:
+        return ""
+    layers, tests = _layers(renorm), _by_layer(renorm)
+    parts = []
+    for layer in injected:
+        t = tests.get(layer)
+        if t is None:
+            parts.append(f"layer {layer}: {_f(layers[layer])}, with no per-layer episode test in this analysis")
+            continue
+        parts.append(
+            f"layer {layer}: {_f(t['delta_M_img'])}, positive in {t['episodes_positive']}, negative in "
+            f"{t['episodes_negative']} of {len(t['per_episode'])} episodes, Wilcoxon p = {_p(t)}: "
+            f"{SAID[_direction(t)]}"
         )
-    if renorm == -1:
-        return text + (
-            "The renormalised ΔM_img is negative: among the non-register keys RetoVLA gives the image patches more "
-            "weight than the baseline, so the raw ΔM_img is the softmax's share and no evidence that the registers "
-            "take over the image tokens' job; these checkpoints contradict the paper's reading."
-        )
-    if renorm is None:
-        return text + "Without a per-episode test of the renormalised ΔM_img these frames cannot say more."
-    return text + (
-        "The renormalised ΔM_img shows no change beyond it, so on these checkpoints the raw ΔM_img is the softmax's "
-        "share and does not support the paper's reading."
+    return f"Where the registers enter, the renormalised ΔM_img per layer is {'; '.join(parts)}."
+
+
+def unregistered_larger(renorm: dict, injected: list[str]) -> dict[str, float]:
+    """The layers without registers whose renormalised Delta M_img is positive and at least that of an injected
+    layer (within SIGN_TOL): an effect there cannot be the registers'."""
+    layers = _layers(renorm)
+    if not injected:
+        return {}
+    floor = min(layers[layer] for layer in injected)
+    return {layer: v for layer, v in layers.items() if layer not in injected and v > SIGN_TOL and v >= floor - SIGN_TOL}
+
+
+def unregistered_sentence(renorm: dict, injected: list[str]) -> str:
+    """Said when a layer without registers shows an equal or larger renormalised Delta M_img than an injected one."""
+    larger, layers = unregistered_larger(renorm, injected), _layers(renorm)
+    if not larger:
+        return ""
+    theirs = ", ".join(f"layer {layer}: {_f(v)}" for layer, v in larger.items())
+    ours = ", ".join(f"{_f(layers[layer])} at layer {layer}" for layer in injected)
+    return (
+        f"A layer without registers shows an equal or larger renormalised ΔM_img ({theirs}, against {ours}); "
+        "there the two checkpoints differ only as two separately trained models do, so an effect of this size "
+        "is not attributable to the registers."
     )
+
+
+def verdict_sentence(renorm: dict, injected: list[str]) -> str:
+    """The reading from the injected layers' own tests: it is supported only where every injected layer's
+    renormalised Delta M_img is significantly positive and no layer without registers matches it."""
+    if not injected:
+        return "No layer gives the registers attention mass, so no ΔM_img here is the registers' doing."
+    tests = _by_layer(renorm)
+    directions = {_direction(tests[layer]) if layer in tests else None for layer in injected}
+    if None in directions:
+        return "Without a per-episode test at every injected layer these frames cannot say more."
+    if directions == {1} and unregistered_larger(renorm, injected):
+        return "So these checkpoints do not show the registers taking over the image tokens' job."
+    if directions == {1}:
+        return (
+            "Where the registers enter, RetoVLA gives the image patches less weight among the non-register keys "
+            "than the baseline does, which is what the paper's reading needs."
+        )
+    if directions == {-1}:
+        return (
+            "Where the registers enter, RetoVLA gives the image patches more weight among the non-register keys "
+            "than the baseline: these checkpoints contradict the paper's reading."
+        )
+    if directions == {0}:
+        return (
+            "Where the registers enter, the renormalised ΔM_img shows no significant change beyond the softmax's "
+            "share, so on these checkpoints the raw ΔM_img does not support the paper's reading."
+        )
+    return (
+        "The injected layers disagree (not every one is significantly positive), so these checkpoints do not "
+        "support the paper's reading."
+    )
+
+
+def baseline_sentence(base: dict) -> str:
+    """The baseline's checkpoint; that its two image masses agree only when they do (K = 0)."""
+    m = base["masses"]
+    if base["registers"] == 0 and abs(m["M_img"] - m["M_img_renorm"]) <= SIGN_TOL:
+        masses = "K = 0, so its two image masses agree"
+    else:
+        masses = f"K = {base['registers']}: M_img {_f(m['M_img'])}, M_img / (1 - M_reg) {_f(m['M_img_renorm'])}"
+    return f"Baseline `{base['checkpoint']}` on the same frames ({masses})."
 
 
 def _comparison_section(result: dict) -> list[str]:
@@ -155,7 +261,7 @@ def _comparison_section(result: dict) -> list[str]:
     lines = [
         "## Against the baseline (Fig. 7)",
         "",
-        f"Baseline `{result['baseline']['checkpoint']}` on the same frames (K = 0, so its two image masses agree).",
+        baseline_sentence(result["baseline"]),
         "",
         "- " + _delta_line("The paper's ΔM_img = M_img(baseline) - M_img(RetoVLA)", c),
         "- " + _delta_line("Renormalised ΔM_img = M_img(baseline) - [M_img / (1 - M_reg)](RetoVLA)", c["renorm"]),

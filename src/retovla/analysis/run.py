@@ -5,10 +5,10 @@ attention masses M_reg / M_img / rest per layer and overall, per frame (Fig. 4a-
 attention map of every camera (Fig. 7a-b), the gate sweep's action delta for sigmoid(g) in [0, 1]
 (Fig. 4c), and the action delta when R_scene is replaced by Gaussian noise of matched statistics
 (Fig. 4d). With a baseline checkpoint: Delta M_img on the same frames, overall, per layer and per
-episode (Fig. 7f), and the difference maps with the most increased patches (Fig. 7c-e). With
-rollouts: masses per held-out episode split by outcome, paired Delta M_img per episode, and the
-closed-loop success rate with R_scene replaced by noise against without (Fig. 4d), and the register gate per
-executed chunk against the gripper's distance to the object (issue 20; gate_trace.py).
+episode (Fig. 7f; its episode test also per layer), and the difference maps with the most increased
+patches (Fig. 7c-e). With rollouts: masses per held-out episode split by outcome, paired Delta M_img per
+episode, and the closed-loop success rate with R_scene replaced by noise against without (Fig. 4d), and
+the register gate per executed chunk against the gripper's distance to the object (issue 20; gate_trace.py).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from .attention import (
     gate_override,
     patch_attention,
     register_noise,
+    sample_layer_masses,
     sample_masses,
     velocity,
     without_registers,
@@ -118,23 +119,28 @@ def mean_over_times(by_time: dict[float, dict]) -> dict:
     return mean
 
 
-def _attention_pass(policy, batch: dict, noise: Tensor, batch_size: int) -> tuple[list, dict, dict, Tensor]:
-    """One forward per frame at FLOW_TIME with the attention captured: (records, per-frame masses,
-    per-camera maps raw and renormalised, v_t B x chunk x A)."""
+def _attention_pass(policy, batch: dict, noise: Tensor, batch_size: int) -> tuple[list, dict, dict, dict, Tensor]:
+    """One forward per frame at FLOW_TIME with the attention captured: (records, per-frame masses (mean
+    over layers), per-frame masses per layer, per-camera maps raw and renormalised, v_t B x chunk x A)."""
     b = noise.shape[0]
     time = torch.full((b,), FLOW_TIME)
     cameras = list(policy.config.image_features)
     records, per_frame, maps, reference = [], defaultdict(list), defaultdict(list), []
+    per_layer: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for i, part in zip(range(0, b, batch_size), _chunks(batch, batch_size), strict=True):
         with capture_cross_attention(policy) as part_records:
             reference.append(velocity(policy, part, noise[i : i + batch_size], time[i : i + batch_size]))
         records += part_records
         for name, values in sample_masses(part_records).items():
             per_frame[name] += values.tolist()
+        for layer, masses in sample_layer_masses(part_records).items():
+            for name, values in masses.items():
+                per_layer[layer][name] += values.tolist()
         for renormalised in (False, True):
             for c, m in enumerate(patch_attention(part_records, renormalised)):
                 maps[(cameras[c], renormalised)].append(m)
-    return records, dict(per_frame), maps, torch.cat(reference)
+    layers = {layer: dict(m) for layer, m in per_layer.items()}
+    return records, dict(per_frame), layers, maps, torch.cat(reference)
 
 
 def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tuple[float, ...] = FLOW_TIMES) -> dict:
@@ -148,7 +154,7 @@ def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tup
     noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)
     # velocity() runs the training forward, which needs an action target; its value does not enter v_t
     batch = {**batch, "action": torch.zeros(b, policy.config.chunk_size, policy.config.action_feature.shape[0])}
-    records, per_frame, maps, reference = _attention_pass(policy, batch, noise, batch_size)
+    records, per_frame, per_frame_layers, maps, reference = _attention_pass(policy, batch, noise, batch_size)
     cameras = list(policy.config.image_features)
     result = {
         "frames": b,
@@ -156,6 +162,7 @@ def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tup
         "action_dims": action_dims(policy),
         "masses": attention_masses(records),
         "per_frame": per_frame,
+        "per_frame_layers": per_frame_layers,  # the same per layer l: {l: {M_reg: [..], ...}}
         "maps": mean_maps({c: torch.cat(maps[(c, False)]) for c in cameras}),
         "maps_renorm": mean_maps({c: torch.cat(maps[(c, True)]) for c in cameras}),
         "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),  # the scale of Delta A
@@ -185,33 +192,50 @@ def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tup
     return result
 
 
-def image_mass_delta(reto: dict, baseline: dict, episode_index: list[int], key: str = "M_img") -> dict:
-    """Delta of the image mass `key` (M_img or M_img_renorm), baseline minus RetoVLA, on the same frames:
-    overall, per layer, per frame, per episode (mean over its frames; Fig. 7f) with a Wilcoxon
-    signed-rank test over episodes."""
+def _episode_test(per_frame: list[float], episode_index: list[int]) -> dict:
+    """Per episode the mean Delta over its frames (Fig. 7f), the episodes of each sign and a Wilcoxon
+    signed-rank test over episodes (p None under 2 episodes or with every Delta 0)."""
     from scipy import stats
 
-    pairs = zip(baseline["per_frame"][key], reto["per_frame"][key], strict=True)
-    per_frame = [bm - rm for bm, rm in pairs]
     by_episode: dict[int, list[float]] = defaultdict(list)
     for episode, delta in zip(episode_index, per_frame, strict=True):
         by_episode[episode].append(delta)
     per_episode = [{"episode": e, "frames": len(d), "delta_M_img": sum(d) / len(d)} for e, d in by_episode.items()]
     deltas = [e["delta_M_img"] for e in per_episode]
     test = stats.wilcoxon(deltas) if len(deltas) >= 2 and any(deltas) else None
-    base_layers = baseline["masses"]["layers"]
     return {
-        "delta_M_img": baseline["masses"][key] - reto["masses"][key],
-        "layers": {
-            layer: base_layers[layer][key] - m[key]
-            for layer, m in reto["masses"]["layers"].items()
-            if layer in base_layers
-        },
-        "per_frame": per_frame,
         "per_episode": per_episode,
         "episodes_positive": sum(d > SIGN_TOL for d in deltas),
         "episodes_negative": sum(d < -SIGN_TOL for d in deltas),
         "wilcoxon_p": None if test is None else float(test.pvalue),
+    }
+
+
+def image_mass_delta(reto: dict, baseline: dict, episode_index: list[int], key: str = "M_img") -> dict:
+    """Delta of the image mass `key` (M_img or M_img_renorm), baseline minus RetoVLA, on the same frames:
+    overall, per layer, per frame, per episode (mean over its frames; Fig. 7f) with a Wilcoxon
+    signed-rank test over episodes; "layer_tests": that episode test per layer l on Delta at l alone (the
+    layer average mixes the injected layers with those without registers)."""
+    pairs = zip(baseline["per_frame"][key], reto["per_frame"][key], strict=True)
+    per_frame = [bm - rm for bm, rm in pairs]
+    base_layers = baseline["masses"]["layers"]
+    layers = {
+        layer: base_layers[layer][key] - m[key] for layer, m in reto["masses"]["layers"].items() if layer in base_layers
+    }
+    reto_frames, base_frames = reto.get("per_frame_layers", {}), baseline.get("per_frame_layers", {})
+    layer_tests = {}
+    for layer in layers:
+        if layer in reto_frames and layer in base_frames:
+            pairs = zip(base_frames[layer][key], reto_frames[layer][key], strict=True)
+            layer_tests[layer] = {"delta_M_img": layers[layer]} | _episode_test(
+                [bm - rm for bm, rm in pairs], episode_index
+            )
+    return {
+        "delta_M_img": baseline["masses"][key] - reto["masses"][key],
+        "layers": layers,
+        "per_frame": per_frame,
+        **_episode_test(per_frame, episode_index),
+        "layer_tests": layer_tests,
     }
 
 
@@ -280,7 +304,8 @@ def analyze_checkpoint(
         base, base_pre, base_post = load_for_analysis(baseline)
         base_result = analyze(base, base_pre(dict(observations)))
         result["baseline"] = {"checkpoint": str(baseline), "registers": base.config.num_register_tokens} | {
-            k: base_result[k] for k in ("masses", "per_frame", "maps", "maps_renorm", "velocity_norm")
+            k: base_result[k]
+            for k in ("masses", "per_frame", "per_frame_layers", "maps", "maps_renorm", "velocity_norm")
         }
         result["comparison"] = compare_with_baseline(result, base_result, raw["episode_index"])
     if rollouts:
