@@ -260,10 +260,11 @@ def _add_run(sub) -> None:
     p.add_argument(
         "--preset",
         default="default",
-        help="default (metaworld:spatial, about 15 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
-        "task), libero (libero:libero_spatial, see README for its time), libero-stats, sim (the paper's five "
-        "simulation tasks, about 80 min here), sim-stats (the same, 3 seeds, 450 paired episodes: a GPU run), demo "
-        "(the toy task, minutes), minimal and libero-minimal (tests)",
+        help="default (metaworld:spatial, about 10 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
+        "task), precision (four Meta-World precision tasks where SmolVLA is off the floor: docs/benchmark.md), "
+        "precision-stats (the same, 3 seeds, 300 paired episodes), libero (libero:libero_spatial, see README for "
+        "its time), libero-stats, sim (the paper's five simulation tasks, about 80 min here), sim-stats (the same, "
+        "3 seeds, 450 paired episodes: a GPU run), demo (the toy task, minutes), minimal and libero-minimal (tests)",
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")

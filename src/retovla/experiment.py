@@ -184,6 +184,29 @@ PRESETS: dict[str, dict] = {
         "eval_episodes": 30,
         "val_episodes": 5,
     },
+    # four Meta-World precision tasks the difficulty map found SmolVLA off the floor on (docs/benchmark.md, "The
+    # difficulty map"), with 2.5x the map's demonstrations per task; validation and test run 25 envs at a time
+    "precision": {
+        "suite": "metaworld:precision",
+        "suite_options": {"episode_length": 200},
+        "episodes_per_task": 50,
+        "steps": 10000,
+        "eval_episodes": 25,
+        "val_episodes": 5,
+        "eval_batch_size": 25,
+    },
+    # the same, 3 training seeds: 300 paired test episodes detect +12%p (Table III's MSR gain) with 80% power at
+    # discordance up to psi = 0.55 (tests/test_presets.py checks psi = 0.5)
+    "precision-stats": {
+        "suite": "metaworld:precision",
+        "suite_options": {"episode_length": 200},
+        "seeds": (0, 1, 2),
+        "episodes_per_task": 50,
+        "steps": 10000,
+        "eval_episodes": 25,
+        "val_episodes": 5,
+        "eval_batch_size": 25,
+    },
     # the toy spatial task (target seen only in the image): SmolVLA vs RetoVLA in minutes
     "demo": {
         "suite": "toy",

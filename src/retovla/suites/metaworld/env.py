@@ -53,6 +53,22 @@ SUITES: dict[str, tuple[str, ...]] = {
         "reach-v3",
     ),
     "spatial-mini": ("button-press-topdown-v3", "drawer-close-v3"),
+    # the difficulty map's candidates (docs/benchmark.md, "The difficulty map"): placements randomised, seen
+    # only in the image, and each task needs the hand at a small object or slot
+    "precision-map": (
+        "pick-place-v3",
+        "peg-insert-side-v3",
+        "shelf-place-v3",
+        "assembly-v3",
+        "pick-out-of-hole-v3",
+        "bin-picking-v3",
+        "stick-pull-v3",
+        "hammer-v3",
+        "push-v3",
+        "sweep-into-v3",
+    ),
+    # the four the map found SmolVLA furthest off the floor on (15-30% at 20 demos, 10,000 steps, 64 px)
+    "precision": ("pick-out-of-hole-v3", "stick-pull-v3", "bin-picking-v3", "peg-insert-side-v3"),
 }
 
 
