@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -97,12 +96,12 @@ def probe(args: argparse.Namespace) -> list[dict]:
     from retovla import machine
     from retovla.evaluation import summarize_tasks
     from retovla.experiment import build_data, evaluate_run, train
+    from retovla.suites.base import GENERATION_FILE
 
     s, out = settings(args), Path(args.out).resolve()
-    suite, seconds = s.make_suite(), {}
-    started = time.perf_counter()
+    suite = s.make_suite()
     data = build_data(s, suite, out)
-    seconds["data"] = time.perf_counter() - started
+    seconds = {"data": json.loads((data / GENERATION_FILE).read_text())["seconds"]}  # when each phase ran
     record = train(s, suite, data, ensure_tiny_vlm("tiny"), 0, 0, out)  # training seed 0, K = 0
     seconds["training"] = record["seconds"]
     saved = {int(step): model for step, model in record["saved"].items()}
@@ -115,11 +114,10 @@ def probe(args: argparse.Namespace) -> list[dict]:
         at = replace(s, n_action_steps=horizon)
         run = replace(at.eval_run(f"eval step {step} horizon {horizon}"), episodes=episodes, split=args.split)
         run = replace(run, batch_size=args.batch_size)
-        started = time.perf_counter()
         at_step = None if step == last and args.split == "test" else step  # the names of before for the test split
         path = eval_path(out, args.split, at_step, horizon, s.n_action_steps)
         results = evaluate_run(at, suite, str(saved[step]), record, path, run)
-        seconds[path.stem] = time.perf_counter() - started
+        seconds[path.stem] = results["seconds"]
         per_task = summarize_tasks(results["episodes"], suite.tasks())
         rows.append(
             {
