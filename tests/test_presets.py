@@ -1,5 +1,6 @@
 """The named budgets: each builds (suite, tasks, arms) before anything runs, and each `*-stats` preset has the
-paired episodes to detect the paper's simulation effect (+12%p, Table III) even at the worst discordance."""
+paired episodes to detect the paper's simulation effect (+12%p, Table III) with 80% power at discordance up to
+psi = 0.5 (not at any: psi = 1 needs 543 pairs; Table III's per-task rates allow psi up to 0.54, docs/benchmark.md)."""
 
 import pytest
 
@@ -20,7 +21,7 @@ def test_every_preset_builds_its_suite_and_arms(name):
 
 
 @pytest.mark.parametrize("name", [n for n in PRESETS if n.endswith("stats")])
-def test_stats_presets_detect_the_papers_simulation_gain_at_any_discordance(name):
+def test_stats_presets_detect_the_papers_simulation_gain_up_to_half_discordance(name):
     n = paired_episodes(name)
     assert mcnemar_minimum_detectable_difference(n, 0.5) <= PAPER_SIM_GAIN, (name, n)
     assert len(preset(name).seeds) >= 3 and preset(name).val_episodes > 0  # seed spread, checkpoint choice

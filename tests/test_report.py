@@ -191,15 +191,17 @@ def test_one_task_and_tiny_runs_say_n_a_and_stay_json():
 
 
 def test_detectable_sentence_follows_its_numbers():
-    """'detected at least 4 times in 5' only where the detectable difference is at most the paper's +12%p; the
-    LIBERO changes 'all below' it only where it exceeds +1%p; 'a lower bound' only with too few discordant pairs."""
+    """'detected with at least 80% power at the discordance this run observed' (post hoc) only where the detectable
+    difference is at most the paper's +12%p; the LIBERO changes 'all below' it only where it exceeds +1%p; 'a lower
+    bound' only with too few discordant pairs."""
     from retovla.report import detectable_sentence
 
     def row(d: float, n: int = 80, k: int = 20) -> dict:
         return {"detectable": d, "n": n, "discordant": k}
 
     text = detectable_sentence(row(0.10))
-    assert "would be detected at least 4 times in 5" in text and "are all below that" in text
+    assert "would be detected with at least 80% power at the discordance this run observed" in text
+    assert "a post-hoc figure" in text and "4 times in 5" not in text and "are all below that" in text
     assert "a lower bound" not in text and "(+12.0%p, Table III)" in text and "(0.0 to +1.0%p, Table II)" in text
     text = detectable_sentence(row(0.15))
     assert "would often go unseen" in text and "detected at least" not in text and "are all below that" in text

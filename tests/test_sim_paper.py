@@ -33,3 +33,13 @@ def test_rows_hold_both_the_papers_and_this_runs_rates_for_the_tasks_run():
 @pytest.mark.parametrize("other", ["metaworld/button-press", "libero_spatial/0"])
 def test_a_run_with_no_sim_task_adds_nothing(other):
     assert paper_beside_ours(_results(other, [True]), _results(other, [False])) == []
+
+
+def test_pick_and_place_row_says_the_paper_prints_6_for_its_8():
+    """Table III prints +6.0%p for Pick and Place (88% -> 96%); the table computes +8.0 and says so, only there."""
+    lines = paper_beside_ours(_results("pick_place", [True, False]), _results("pick_place", [True, True]))
+    row = next(line for line in lines if line.startswith("| Pick and Place"))
+    assert [c.strip() for c in row.split("|")[1:-1]][1:4] == ["88.0%", "96.0%", "+8.0%p"]
+    assert any("Table III prints +6.0%p for Pick and Place" in line for line in lines)
+    jenga = paper_beside_ours(_results("jenga", [True]), _results("jenga", [False]))
+    assert not any("prints +6.0%p" in line for line in jenga)

@@ -144,7 +144,12 @@ def detectable_sentence(row: dict) -> str:
         if k < d * n
         else ""
     )
-    seen = "would be detected at least 4 times in 5" if d <= PAPER_SIM_GAIN else "would often go unseen"
+    seen = (
+        "would be detected with at least 80% power at the discordance this run observed (a post-hoc figure from "
+        "its own outcomes, not a power it was designed to)"
+        if d <= PAPER_SIM_GAIN
+        else "would often go unseen"
+    )
     # Table II's changes run from 0 to PAPER_LIBERO_MAX: all below d, or the largest at least d
     libero = "are all below that" if d > PAPER_LIBERO_MAX else "reach it at their largest"
     return (
@@ -584,7 +589,7 @@ def _write_files(s, runs: list[dict], folder: Path, command: str, data: Path, su
         "",
         f"Command: `{command or 'run_experiment(...)'}`; settings in "
         "[config.json](config.json), every lerobot-train command line in [commands.txt](commands.txt), "
-        "per-episode results under `../eval/`.",
+        "per-episode results in the run folder's `eval/` (`../eval/` from this report; `retovla records` copies it).",
         "",
     ]
 

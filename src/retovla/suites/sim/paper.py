@@ -22,6 +22,13 @@ PAPER_TABLE_III: dict[str, tuple[float, float]] = {
 }
 
 
+#: where the table's paper Δ (computed from the rates) differs from what Table III prints
+MISPRINT = (
+    " The paper Δ column is computed from the rates: Table III prints +6.0%p for Pick and Place, whose rates "
+    "(88% -> 96%) give +8.0%p (a misprint in the paper)."
+)
+
+
 def paper_msr(tasks: list[str]) -> tuple[float, float, float, float]:
     """(SmolVLA mean, its SE, RetoVLA mean, its SE) of Table III over `tasks` (all five: 62.8, 11.56, 74.8, 8.8)."""
     base = mean_and_standard_error([PAPER_TABLE_III[t][0] for t in tasks])
@@ -40,7 +47,8 @@ def paper_beside_ours(baseline: list[dict], candidate: list[dict]) -> list[str]:
         "### Beside the paper's Table III",
         "",
         "The paper's rates are for its own (unreleased) simulation after 100k steps at batch 64; ours are this "
-        "run's, on this suite's reconstruction of the tasks (docs/sim.md), at this run's budget.",
+        "run's, on this suite's reconstruction of the tasks (docs/sim.md), at this run's budget."
+        + (MISPRINT if "pick_place" in tasks else ""),
         "",
         "| Task | paper SmolVLA | paper RetoVLA | paper Δ | this run SmolVLA | this run RetoVLA "
         "| this run Δ [95% paired CI] |",
