@@ -8,7 +8,7 @@ k/v projections and the action/state projections float32), batch 1, chunk 50, 10
   retovla K=2 eager    RetoVLA with fast_inference=false (LeRobot's code path + the registers)
   retovla K=2 fast     RetoVLA's fast path (the default)
   retovla K=0 fast     SmolVLA's network on the fast path (the registers' overhead: K=2 fast / K=0 fast)
-  retovla K=2 graph    the exported computation (retovla.export_onnx's PrefixGraph + FlowStepGraph, pure
+  retovla K=2 graph    the exported computation (retovla.export.graphs' PrefixGraph + FlowStepGraph, pure
                        tensor code) with the whole chunk captured in one CUDA graph and replayed
   retovla K=0 graph    the same for K=0 (the registers' overhead on this path)
   retovla K=2 compiled (--compile) those graph modules through torch.compile; compile time and graph breaks are
@@ -108,7 +108,7 @@ class GraphChunk:
     torch.compile first."""
 
     def __init__(self, policy, inputs: dict, noise: torch.Tensor, capture: bool, compile_mode: str | None = None):
-        from retovla.export_onnx import FlowStepGraph, PrefixGraph
+        from retovla.export.graphs import FlowStepGraph, PrefixGraph
 
         self.prefix = PrefixGraph(policy).eval()
         self.step = FlowStepGraph(policy, self.prefix.expert_layers).eval()
@@ -155,7 +155,7 @@ class GraphChunk:
 
 def chunk_call(path: str, models: dict, inputs: dict, noise: torch.Tensor, device: str, compile_mode=None):
     """(callable returning the chunk, setup seconds, notes) for one path."""
-    from retovla.export_onnx import reference_chunk
+    from retovla.export.writer import reference_chunk
 
     name, _, kind = path.rpartition(" ")
     policy = models[MODEL_OF[name]]

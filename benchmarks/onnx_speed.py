@@ -42,7 +42,9 @@ from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 import speed_vs_smolvla as svs
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
-from retovla.export_onnx import FlowStepGraph, OnnxPolicy, PrefixGraph, export_policy, reference_chunk
+from retovla.export.graphs import FlowStepGraph, PrefixGraph
+from retovla.export.runtime import OnnxPolicy
+from retovla.export.writer import export_policy, reference_chunk
 
 VARIANTS = ("smolvla", "retovla fast", "retovla onnx", "smolvla onnx")
 

@@ -13,8 +13,9 @@ from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 
 pytest.importorskip("onnxruntime")
 
-from retovla.export_cli import add_export_parser, load_for_export
-from retovla.export_onnx import OnnxPolicy, check_exportable, example_inputs, export_policy, reference_chunk
+from retovla.export.cli import add_export_parser, load_for_export
+from retovla.export.runtime import OnnxPolicy
+from retovla.export.writer import check_exportable, example_inputs, export_policy, reference_chunk
 
 TOL = 1e-4  # issue 19: max |delta a| in float32
 TASKS = ["pick up the red block and place it in the bowl", "open the drawer", "push the puck to the goal"]

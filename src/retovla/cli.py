@@ -598,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serving_parsers(sub)
 
-    from .export_cli import add_export_parser  # export (ONNX)
+    from .export.cli import add_export_parser  # export (ONNX)
 
     add_export_parser(sub)
 

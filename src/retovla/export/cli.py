@@ -1,6 +1,7 @@
 """`retovla export CKPT --out DIR`: a RetoVLA or SmolVLA checkpoint as ONNX graphs + what pre/post-processing needs.
 
-Hooked into `retovla` by `add_export_parser(sub)` in cli.build_parser; see retovla.export_onnx for the format.
+Hooked into `retovla` by `add_export_parser(sub)` in cli.build_parser; see the package docstring (retovla.export) for
+the format.
 """
 
 from __future__ import annotations
@@ -14,9 +15,9 @@ Writes the policy of a checkpoint folder (RetoVLA, or LeRobot SmolVLA: K = 0) as
 (one flow-matching step of the action expert), plus policy.json (inputs, shapes, settings),
 normalization.safetensors (the preprocessor's and postprocessor's statistics) and tokenizer.json (the task
 prompt's tokenizer, as LeRobot's preprocessor runs it). Weights are exported in float32; batch is dynamic.
-Run it with retovla.export_onnx.OnnxPolicy (onnxruntime):
+Run it with retovla.export.runtime.OnnxPolicy (onnxruntime):
 
-  from retovla.export_onnx import OnnxPolicy
+  from retovla.export.runtime import OnnxPolicy
   policy = OnnxPolicy("DIR")
   actions = policy.predict_action_chunk({"observation.images.cam0": image, "observation.state": state},
                                         task="pick up the cube")   # B x chunk x action_dim, robot units
@@ -34,7 +35,7 @@ def load_for_export(checkpoint: str | Path):
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    from .evaluation import check_checkpoint_folder
+    from ..evaluation import check_checkpoint_folder
 
     register_third_party_plugins()  # the retovla policy type and its processor steps
     checkpoint = Path(checkpoint)
@@ -57,7 +58,7 @@ def load_for_export(checkpoint: str | Path):
 
 
 def _export(args: argparse.Namespace) -> None:
-    from .export_onnx import export_policy
+    from .writer import export_policy
 
     policy, pre, post = load_for_export(args.checkpoint)
     meta = export_policy(
@@ -81,7 +82,7 @@ def _export(args: argparse.Namespace) -> None:
 
 def add_export_parser(sub: argparse._SubParsersAction) -> None:
     """Adds `export` to the `retovla` subcommands."""
-    from .export_onnx import EXPORTERS, OPSET
+    from .writer import EXPORTERS, OPSET
 
     p = sub.add_parser(
         "export",
