@@ -1,7 +1,7 @@
 """LIBERO behind the suite contract: `libero:<suite>` (libero_spatial, libero_object, libero_goal, libero_10).
 
 Offline setup (`setup.py`: bundled assets, this install's config), LeRobot's LIBERO env with fast
-rendering (`env.py`), the scripted expert (`expert.py`), its demos in LeRobot's LIBERO
+rendering (`env.py`), the scripted expert (`expert/`), its demos in LeRobot's LIBERO
 layout (`demos.py`), the evaluation on LIBERO's fixed init states (`evaluation.py`) and the paper's
 appendix tables (`tables.py`) are this folder's. `configure()` runs when a suite object is made, before
 hf-libero is first imported, never at import time.
