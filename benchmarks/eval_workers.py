@@ -29,8 +29,8 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from retovla import machine
-from retovla.evaluation import PolicySource, default_workers, evaluate_checkpoint
-from retovla.parallel import EvalPool
+from retovla.evaluation import PolicySource, evaluate_checkpoint
+from retovla.parallel import EvalPool, default_workers
 from retovla.suites import EvalRun, get_suite
 
 

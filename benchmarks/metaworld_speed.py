@@ -24,11 +24,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from retovla.evaluation import identity_processors
 from retovla.suites import EvalRun, get_suite
 from retovla.suites.metaworld.demos import generate_dataset
 from retovla.suites.metaworld.env import EnvSettings, camera_keys, make_env, suite_tasks
 from retovla.suites.metaworld.evaluation import ScriptedExpertPolicy
+from retovla.suites.rollout import identity_processors
 
 
 def per_minute(policy, pre, post, tasks, episodes: int, settings: EnvSettings) -> float:

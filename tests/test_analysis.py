@@ -14,10 +14,10 @@ from retovla.analysis.attention import (
     attention_weights,
     capture_cross_attention,
     gate_override,
-    register_noise,
     velocity,
     without_registers,
 )
+from retovla.register_noise import register_noise
 
 
 def make_policy(vlm, **overrides):

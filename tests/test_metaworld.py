@@ -7,11 +7,12 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
 from conftest import IMG, MW_TASK, train_policy
-from retovla.evaluation import identity_processors, load_checkpoint
+from retovla.evaluation import load_checkpoint
 from retovla.suites import EvalRun, get_suite
 from retovla.suites.metaworld.demos import generate_dataset
 from retovla.suites.metaworld.env import EVAL_SEED_BASE, SUITES, EnvSettings, make_env, suite_tasks
 from retovla.suites.metaworld.evaluation import ScriptedExpertPolicy, settings_for_policy
+from retovla.suites.rollout import identity_processors
 from retovla.training import lerobot_train_command, run_lerobot_train
 
 TASK = MW_TASK

@@ -10,28 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from .parallel import default_workers, evaluate_in_workers
 from .stats import SE_LABEL, mean_and_standard_error, percent_points, wilson_interval
-
-
-def identity_pipeline():
-    """A LeRobot processor pipeline that passes observations through unchanged (env side of eval_policy)."""
-    from lerobot.processor import PolicyProcessorPipeline
-
-    return PolicyProcessorPipeline(steps=[])
-
-
-def identity_processors():
-    """(preprocessor, postprocessor) that pass observations and actions through unchanged."""
-    from lerobot.processor import PolicyProcessorPipeline, policy_action_to_transition, transition_to_policy_action
-
-    post = PolicyProcessorPipeline(
-        steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
-    )
-    return identity_pipeline(), post
 
 
 def check_checkpoint_folder(checkpoint: str | Path, or_else: str = "") -> None:
@@ -104,7 +87,7 @@ class PolicySource:
         if not self.register_noise:
             yield policy, pre, post
             return
-        from .analysis.attention import register_noise
+        from .register_noise import register_noise  # torch: this module loads without it
 
         with register_noise(policy, scale=self.register_noise, seed=None):
             yield policy, pre, post
@@ -151,8 +134,6 @@ def evaluate_checkpoint(
     elif pool is not None:
         results = pool.evaluate(source, run, batches)
     else:
-        from .parallel import evaluate_in_workers
-
         results = evaluate_in_workers(suite, source, run, batches, workers)
     results |= {"checkpoint": source.checkpoint, "register_noise": source.register_noise, "workers": workers}
     results["split"] = run.split  # test, or validation (choosing a checkpoint: `checkpoints.best_checkpoint`)
@@ -178,40 +159,6 @@ def merge_shards(shards: list[dict]) -> dict:
     episodes = sorted((e for s in shards for e in s["episodes"]), key=lambda e: (order[e["task"]], e["start"]))
     merged = {k: shards[0].get(k) for k in same} | {"episodes": episodes, "seconds": sum(s["seconds"] for s in shards)}
     return merged | {"workers": max(s.get("workers", 1) for s in shards), "shards": count}
-
-
-def default_workers() -> int:
-    """The number of cores this process may use."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def eval_batch(
-    policy, preprocessor, postprocessor, vec, start: int, env_processors=None, videos: int = 0, videos_dir=None
-) -> list[dict]:
-    """One batch of the grid through LeRobot's `eval_policy`: `vec.num_envs` episodes, env j reset with seed
-    `start + j`, the policy's sampling noise seeded with `start`, the first `videos` saved under `videos_dir`.
-    `env_processors`: LeRobot's (env preprocessor, env postprocessor) of the suite (None: identity).
-
-    Returns LeRobot's per-episode records ({"episode_ix", "seed", "success", "sum_reward", ...})."""
-    import torch
-    from lerobot.scripts.lerobot_eval import eval_policy
-
-    env_pre, env_post = env_processors or (identity_pipeline(), identity_pipeline())
-    torch.manual_seed(start)
-    with torch.no_grad():
-        result = eval_policy(
-            env=vec,
-            policy=policy,
-            env_preprocessor=env_pre,
-            env_postprocessor=env_post,
-            preprocessor=preprocessor,
-            postprocessor=postprocessor,
-            n_episodes=vec.num_envs,
-            max_episodes_rendered=videos,
-            videos_dir=None if videos <= 0 else Path(videos_dir),
-            start_seed=start,
-        )
-    return result["per_episode"]
 
 
 def summarize_tasks(records: list[dict], tasks: list[str] | tuple[str, ...] | None = None) -> dict[str, dict]:

@@ -12,17 +12,18 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+
+from .suites import get_suite
 
 _WORKER: dict = {}
 
 
 def _start(recipe: tuple, threads: int) -> None:
-    import torch
-
-    from .suites import get_suite
+    import torch  # heavy: the parent loads this module without it
 
     torch.set_num_threads(threads)
     _WORKER.update(suite=get_suite(*recipe), source=None, stack=contextlib.ExitStack())
@@ -62,8 +63,6 @@ class EvalPool:
     def _pool(self) -> ProcessPoolExecutor:
         """The processes, started at the first evaluation (a job whose evaluations are all reused starts none)."""
         if self._executor is None:
-            from .evaluation import default_workers
-
             threads, context = max(1, default_workers() // self.workers), multiprocessing.get_context("spawn")
             initargs = (self.suite.recipe(), threads)
             self._executor = ProcessPoolExecutor(self.workers, context, initializer=_start, initargs=initargs)
@@ -71,7 +70,7 @@ class EvalPool:
 
     def evaluate(self, source, run, batches: list) -> dict:
         """`suite.evaluate` of `batches` with `source`'s policy; the same records as the serial run."""
-        from tqdm import tqdm
+        from tqdm import tqdm  # 0.2 s: loaded when an evaluation runs, not with `evaluation`
 
         started = time.perf_counter()
         protocol = self._pool.submit(_protocol, source, run)
@@ -89,6 +88,11 @@ class EvalPool:
             ) from None
         episodes = [e for i in range(len(batches)) for e in done[i]]
         return self.suite.result(episodes, protocol, time.perf_counter() - started)
+
+
+def default_workers() -> int:
+    """The number of cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def evaluate_in_workers(suite, source, run, batches: list, workers: int) -> dict:

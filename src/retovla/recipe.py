@@ -31,6 +31,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .suites import SUITES, GpuTarget, suite_class
+
 STARTS = {
     "vlm": ("load_vlm_weights", "true"),
     "smolvla_base": ("pretrained_path", "lerobot/smolvla_base"),
@@ -40,34 +42,8 @@ REGISTERS = (0, 2)  # the baseline and the paper's two Register Tokens
 PAPER_BENCHMARK = "libero"
 
 
-@dataclass(frozen=True)
-class GpuTarget:
-    """Where a suite's paper-scale comparison gets its demonstrations and what it evaluates.
-
-    suite: the registry name, `retovla evaluate --suite`'s and the output names' prefix (outputs/<suite>_...);
-    dataset: lerobot-train's `--dataset.*` arguments; selections: evaluated one result file each as
-    `<suite>:<selection>` (empty: the whole suite, one file); episodes: per task; prepare: shell commands
-    run first (making the demonstrations); evaluate_options: more `retovla evaluate` arguments; docs: where
-    the choices are stated."""
-
-    suite: str
-    dataset: tuple[str, ...]
-    episodes: int
-    docs: str
-    selections: tuple[str, ...] = ()
-    prepare: tuple[str, ...] = ()
-    evaluate_options: tuple[str, ...] = ()
-
-    @property
-    def specs(self) -> tuple[str, ...]:
-        """The `--suite` spellings evaluated."""
-        return tuple(f"{self.suite}:{s}" for s in self.selections) or (self.suite,)
-
-
 def gpu_target(name: str) -> GpuTarget:
     """The paper-scale target of the registry's suite `name`; a clear error for a suite without one."""
-    from .suites import SUITES, suite_class
-
     if ":" in name:
         raise ValueError(f"the recipe covers a whole suite: give its name ({name.partition(':')[0]}); got {name!r}.")
     target = suite_class(name).gpu_target()

@@ -97,6 +97,7 @@ def attention_record(layer: int, alpha: Tensor, num_registers: int, camera_index
 
 
 MASSES = ("M_reg", "M_img", "M_rest", "M_img_renorm")
+SIGN_TOL = 1e-6  # |Delta M_img| (and a mass) below this counts as neither positive nor negative (float32 round-off)
 
 
 def _group_masses(r: dict) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -214,27 +215,6 @@ def gate_override(policy, value: float | None):
         yield
     finally:
         gate.override = previous
-
-
-@contextmanager
-def register_noise(policy, scale: float = 1.0, seed: int | None = 0):
-    """Replace R_scene by (1 - scale) R_scene + scale N, N Gaussian with R_scene's mean and std.
-
-    scale 1 is the paper's noise replacement; scale 0 changes nothing. N is drawn from a generator seeded
-    with `seed`, or with seed None from torch's global one (which the evaluation seeds per batch, so that
-    batches run in any order or process draw the same noise).
-    """
-    generator = None if seed is None else torch.Generator().manual_seed(seed)
-
-    def replace(module, args, r_scene):
-        noise = torch.randn(r_scene.shape, generator=generator).to(r_scene) * r_scene.std() + r_scene.mean()
-        return (1.0 - scale) * r_scene + scale * noise
-
-    handle = policy.model.spatial_aggregator.register_forward_hook(replace)
-    try:
-        yield
-    finally:
-        handle.remove()
 
 
 @contextmanager

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .run import SIGN_TOL  # |Delta M_img| (and a mass) below this counts as 0: float32 round-off
+from .attention import SIGN_TOL
 
 
 def _f(x: float) -> str:

@@ -18,18 +18,22 @@ from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ..evaluation import load_checkpoint
+from ..register_noise import register_noise
+from ..suites import EvalRun, get_suite
 from .attention import (
     MASSES,
+    SIGN_TOL,
     action_delta,
     action_dims,
     attention_masses,
     capture_cross_attention,
     gate_override,
     patch_attention,
-    register_noise,
     sample_layer_masses,
     sample_masses,
     velocity,
@@ -37,18 +41,19 @@ from .attention import (
 )
 from .gate_trace import GateTracer
 from .maps import difference_maps, mean_maps, model_view
+from .plots import plot_analysis
+from .report import write_analysis_report
 
 # sigmoid(g) forced by the gate sweep; with register_gate="query" sigmoid(b_l), the tokens' gate offset
 GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
 FLOW_TIME = 0.5  # t of the masses, the maps and the t = 0.5 Delta A (a choice of ours; the paper gives no t)
 # Delta A is also averaged over this grid of flow times (ours; t = 1 is pure noise in LeRobot's a_t):
 FLOW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-SIGN_TOL = 1e-6  # |Delta M_img| below this counts as neither positive nor negative (float32 round-off)
 
 
 def dataset_frames(dataset_root: str | Path, frames: int, repo_id: str = "local/retovla_metaworld") -> dict:
     """N raw frames spread evenly over a LeRobotDataset: observation.* tensors, task, episode_index."""
-    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets import LeRobotDataset  # heavy: loaded when frames are read
 
     if frames < 1:
         raise ValueError(f"--frames must be at least 1; got {frames}.")
@@ -195,7 +200,7 @@ def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tup
 def _episode_test(per_frame: list[float], episode_index: list[int]) -> dict:
     """Per episode the mean Delta over its frames (Fig. 7f), the episodes of each sign and a Wilcoxon
     signed-rank test over episodes (p None under 2 episodes or with every Delta 0)."""
-    from scipy import stats
+    from scipy import stats  # scipy: loaded on use
 
     by_episode: dict[int, list[float]] = defaultdict(list)
     for episode, delta in zip(episode_index, per_frame, strict=True):
@@ -260,9 +265,8 @@ def compare_with_baseline(reto: dict, baseline: dict, episode_index: list[int]) 
 def load_for_analysis(checkpoint: str | Path, device: str = "cpu"):
     """(policy, pre, post) of a RetoVLA checkpoint, or of a plain SmolVLA one as RetoVLA with K=0
     (bit-identical to SmolVLA, and it has the attention recorder the analysis needs)."""
+    # heavy (LeRobot's SmolVLA, transformers): loaded with the checkpoint
     from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy, to_retovla_config
-
-    from ..evaluation import load_checkpoint
 
     policy, pre, post = load_checkpoint(checkpoint, device=device)
     if not isinstance(policy, RetoVLAPolicy):
@@ -287,8 +291,6 @@ def analyze_checkpoint(
     With `out` (a folder): analysis.json, the plots and report.md are written there. Rollouts run on
     `suite` (any suite of the registry, e.g. `libero:libero_spatial`) at its held-out starts.
     """
-    from ..suites import EvalRun, get_suite
-
     policy, pre, post = load_for_analysis(checkpoint)
     raw = dataset_frames(dataset_root, frames)
     missing = [k for k in policy.config.image_features if k not in raw]
@@ -320,9 +322,6 @@ def analyze_checkpoint(
         if policy.model.register_injection is not None:
             result["noise_rollouts"] = noise_success(policy, pre, post, bench, run, result["rollouts"])
     if out is not None:
-        from .plots import plot_analysis
-        from .report import write_analysis_report
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "analysis.json").write_text(json.dumps(result, indent=2))
@@ -334,8 +333,6 @@ def rollout_masses(policy, preprocessor, postprocessor, suite, run) -> dict:
     """M_reg / M_img / M_rest / M_img_renorm per closed-loop episode (held-out seeds), and their mean ± std by
     outcome (Fig. 4a-b); with registers also "gate_trace": the gate per executed chunk against the gripper's
     distance to the object (`gate_trace.GateTracer`)."""
-    import numpy as np
-
     starts: list[int] = []
     reset, tracer = policy.reset, None
 
@@ -400,7 +397,7 @@ def paired_episode_delta(baseline_episodes: list[dict], reto_episodes: list[dict
 def noise_success(policy, preprocessor, postprocessor, suite, run, clean: dict) -> dict:
     """Closed-loop success with R_scene replaced by matched Gaussian noise vs without, on the same
     held-out seeds: Wilson intervals, the paired difference interval and McNemar's exact test."""
-    from ..stats import mcnemar_exact, paired_difference_interval, wilson_interval
+    from ..stats import mcnemar_exact, paired_difference_interval, wilson_interval  # scipy: loaded on use
 
     with register_noise(policy, scale=1.0):
         noisy = suite.evaluate(policy, preprocessor, postprocessor, run)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 
-from .base import DataBudget, EvalRun, Suite, episode
+from .base import DataBudget, EvalRun, GpuTarget, Suite, episode
 
 #: name -> "module:class" (imported on use, so that importing the registry loads no simulator)
 SUITES: dict[str, str] = {
@@ -45,4 +45,4 @@ def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) 
         raise ValueError(f"{spec}: {err}; this suite's options are: {fields or 'none'}.") from None
 
 
-__all__ = ["SUITES", "DataBudget", "EvalRun", "Suite", "episode", "get_suite", "suite_class"]
+__all__ = ["SUITES", "DataBudget", "EvalRun", "GpuTarget", "Suite", "episode", "get_suite", "suite_class"]

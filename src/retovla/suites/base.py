@@ -32,14 +32,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
-if TYPE_CHECKING:
-    from ..recipe import GpuTarget
+from .rollout import eval_batch
 
 #: The file a finished demo generation writes last (its presence marks the dataset done).
 GENERATION_FILE = "retovla_generation.json"
@@ -130,6 +130,30 @@ class OpenEnvs:
         self._envs.clear()
 
 
+@dataclass(frozen=True)
+class GpuTarget:
+    """Where a suite's paper-scale comparison gets its demonstrations and what it evaluates.
+
+    suite: the registry name, `retovla evaluate --suite`'s and the output names' prefix (outputs/<suite>_...);
+    dataset: lerobot-train's `--dataset.*` arguments; selections: evaluated one result file each as
+    `<suite>:<selection>` (empty: the whole suite, one file); episodes: per task; prepare: shell commands
+    run first (making the demonstrations); evaluate_options: more `retovla evaluate` arguments; docs: where
+    the choices are stated."""
+
+    suite: str
+    dataset: tuple[str, ...]
+    episodes: int
+    docs: str
+    selections: tuple[str, ...] = ()
+    prepare: tuple[str, ...] = ()
+    evaluate_options: tuple[str, ...] = ()
+
+    @property
+    def specs(self) -> tuple[str, ...]:
+        """The `--suite` spellings evaluated."""
+        return tuple(f"{self.suite}:{s}" for s in self.selections) or (self.suite,)
+
+
 class Suite(ABC):
     """A benchmark behind the contract. `name` is the registry key; `selection` picks its tasks (for
     example a Meta-World suite name, or a LIBERO suite); `options` holds the suite's own settings."""
@@ -197,11 +221,9 @@ class Suite(ABC):
         sampling noise is seeded with `batch.start` first, so the batch does not depend on earlier ones."""
 
     def seeded_rollouts(self, policy, preprocessor, postprocessor, vec, batch: Batch, run: EvalRun) -> list[dict]:
-        """`batch` on the envs `vec` in one LeRobot `eval_policy` call (`retovla.evaluation.eval_batch`: env j
+        """`batch` on the envs `vec` in one LeRobot `eval_policy` call (`suites.rollout.eval_batch`: env j
         from seed `batch.start + j`), saving the task's first `run.videos` episodes under
         `<run.videos_dir or videos>/<task>/start<start>`; `episode` records with the seed and sum_reward."""
-        from ..evaluation import eval_batch
-
         index = batch.start - self.first_start(run)  # this batch's first episode within its task
         videos = min(batch.count, max(0, run.videos - index))
         videos_dir = None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
@@ -215,9 +237,7 @@ class Suite(ABC):
     def evaluate(self, policy, preprocessor, postprocessor, run: EvalRun, batches: list[Batch] | None = None) -> dict:
         """Closed-loop episodes of every batch of the grid (or of `batches`), in order:
         {"suite", "tasks", "episodes": [episode(...)], "protocol", "seconds"}."""
-        import time
-
-        from tqdm import tqdm
+        from tqdm import tqdm  # 0.2 s: loaded when an evaluation runs, not with the registry
 
         started, episodes = time.perf_counter(), []
         batches = self.batches(run) if batches is None else batches

@@ -12,12 +12,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, episode
-
-if TYPE_CHECKING:
-    from ...recipe import GpuTarget
+from ..base import Batch, DataBudget, EvalRun, GpuTarget, OpenEnvs, Suite, episode
 
 
 @dataclass(frozen=True)
@@ -65,7 +61,6 @@ class LiberoSuite(Suite):
     def gpu_target(cls) -> GpuTarget:
         """LeRobot's `lerobot/libero` (the four suites in one dataset), each suite evaluated on its 50 fixed init
         states (one episode per state) without fast rendering, as hub-trained checkpoints are (docs/libero.md)."""
-        from ...recipe import GpuTarget
         from .env import SUITES
 
         return GpuTarget(

@@ -20,6 +20,8 @@ records and the protocol the tables need.
 
 from __future__ import annotations
 
+from ..rollout import eval_batch
+
 
 def image_size_for_policy(policy) -> int:
     """Square image size the checkpoint was trained on (its first camera feature)."""
@@ -42,12 +44,10 @@ def check_init_states(first: int, episodes: int) -> None:
 
 
 def rollout_batch(policy, preprocessor, postprocessor, vec, start: int, env_processors=None) -> list[tuple[int, bool]]:
-    """`vec.num_envs` episodes (`retovla.evaluation.eval_batch`), env j reset with seed `start + j`: from init
+    """`vec.num_envs` episodes (`suites.rollout.eval_batch`), env j reset with seed `start + j`: from init
     state `start + j` (envs made with init states) or from LIBERO's random placement with that seed (the
     validation split). `env_processors`: LeRobot's LIBERO env processors (identity; None: identity).
     Returns (the start it really began from, success) per episode."""
-    from ...evaluation import eval_batch
-
     done = eval_batch(policy, preprocessor, postprocessor, vec, start, env_processors)
     envs = [env.unwrapped for env in vec.envs]
     fixed = envs[0].init_states

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
+from ..rollout import identity_processors
 from .env import EVAL_SEED_BASE, SHIFTS, VALIDATION_SEED_BASE
 
 
@@ -59,7 +60,6 @@ class MetaWorldSuite(Suite):
         return dataclasses.asdict(report)
 
     def expert(self):
-        from ...evaluation import identity_processors
         from .evaluation import ScriptedExpertPolicy
 
         return ScriptedExpertPolicy(), *identity_processors()

@@ -3,7 +3,7 @@
 Any LeRobot policy checkpoint folder (RetoVLA, SmolVLA, ...) is loaded with LeRobot's factory and
 run by `lerobot.scripts.lerobot_eval.eval_policy` on `FastMetaworldEnv`, which renders exactly as the
 dataset generator does. One batch of the suite's grid (`MetaWorldSuite.rollouts`) is one `eval_policy`
-call (`retovla.evaluation.eval_batch`): env j of the batch starts from seed `start + j`, the policy's
+call (`suites.rollout.eval_batch`): env j of the batch starts from seed `start + j`, the policy's
 noise is seeded with `start`.
 """
 

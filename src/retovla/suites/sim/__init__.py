@@ -16,13 +16,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
+from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, GpuTarget, OpenEnvs, Suite, names
+from ..rollout import identity_processors
 from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
-
-if TYPE_CHECKING:
-    from ...recipe import GpuTarget
 
 #: the paper-scale recipe's demonstrations (docs/sim.md, "GPU recipe"): our choices, the paper states none
 RECIPE_DATA, RECIPE_BUDGET = "data/sim", DataBudget(episodes_per_task=50, image_size=256, action_noise=0.1)
@@ -80,8 +77,6 @@ class SimSuite(Suite):
     def gpu_target(cls) -> GpuTarget:
         """The five tasks' scripted demonstrations made first (`RECIPE_BUDGET`) into a local dataset, then 50
         held-out episodes per task (seeds 1,000,000 + i)."""
-        from ...recipe import GpuTarget
-
         b = RECIPE_BUDGET
         generate = (
             f"retovla generate --suite {cls.name} --episodes {b.episodes_per_task} --image-size {b.image_size} "
@@ -123,7 +118,6 @@ class SimSuite(Suite):
         return report
 
     def expert(self):
-        from ...evaluation import identity_processors
         from .evaluation import SimExpertPolicy
 
         return SimExpertPolicy(), *identity_processors()

@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .control import ACTION_NAMES
 from .scene import CAMERAS, TIMESTEP
 
 TRAIN_SEED_BASE = 0
@@ -265,3 +266,16 @@ class SimEnv(gym.Env):
     def forward(self) -> None:
         """Recompute derived state after setting qpos directly (tests)."""
         _mujoco().mj_forward(self.model, self.data)
+
+
+def settings(task: str, groups: dict[str, dict[int, dict]], fps: int = FPS) -> dict:
+    """LeRobot sim settings of `groups`, {group: {task id: `SimEnv` arguments}}, under the name `task` (the
+    `retovla_sim` integration, `lerobot_env.py`, makes their envs)."""
+    names = {"state_names": STATE_NAMES, "action_names": ACTION_NAMES, "robot_type": "panda"}
+    return {
+        "type": "retovla_sim",
+        "task": task,
+        "fps": fps,
+        "control_mode": "delta",
+        "kwargs": {"envs": groups},
+    } | names

@@ -1,6 +1,6 @@
 """Closed-loop evaluation of the sim suite through LeRobot's rollout loop, and the scripted expert as a policy.
 
-One batch of the grid is one `eval_policy` call (`retovla.evaluation.eval_batch`) on `batch.count` envs
+One batch of the grid is one `eval_policy` call (`suites.rollout.eval_batch`) on `batch.count` envs
 of a task: env j starts from seed `start + j`, the policy's noise is seeded with `start`. The envs are
 LeRobot's vectorisation (`lerobot_envs.vector_env`: a `LocalVectorEnv` of the `retovla_sim` env type, in which a
 finished env is not stepped until the next rollout), so a batch costs its longest episode.
@@ -9,6 +9,7 @@ finished env is not stepped until the next rollout), so a batch costs its longes
 from __future__ import annotations
 
 from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert  # one config for every scripted expert
+from .env import settings
 
 __all__ = [
     "ScriptedExpertConfig",
@@ -50,8 +51,7 @@ def check_policy_cameras(policy, keys: tuple[str, ...]) -> None:
 def vector_env(count: int, **env_kwargs):
     """`count` envs of one task (`SimEnv(**env_kwargs)`), stepped together (LeRobot's vectorisation,
     `lerobot_envs.vector_env`)."""
-    from ..lerobot_envs import vector_env as lerobot_vector_env
-    from .lerobot_env import settings
+    from ..lerobot_envs import vector_env as lerobot_vector_env  # LeRobot's sim: loaded when envs are made
 
     task = env_kwargs["task"]
     return lerobot_vector_env(settings(task, {task: {0: env_kwargs}}), count)

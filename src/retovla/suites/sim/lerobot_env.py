@@ -24,8 +24,8 @@ from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from ..lerobot_envs import register_integration
-from .control import ACTION_DIM, ACTION_NAMES  # neither module imports MuJoCo
-from .env import FPS, STATE_DIM, STATE_NAMES, check_image_size
+from .control import ACTION_DIM  # neither module imports MuJoCo
+from .env import STATE_DIM, check_image_size, settings
 
 
 @EnvConfig.register_subclass("retovla_sim")
@@ -68,18 +68,6 @@ class SimEnvConfig(EnvConfig):
         else:
             groups = {t: {0: suite.env_kwargs(t, self.image_size)} for t in tasks}
         return settings("all" if self.task in ("", "all") else self.task, groups, self.fps)
-
-
-def settings(task: str, groups: dict[str, dict[int, dict]], fps: int = FPS) -> dict:
-    """LeRobot sim settings of `groups`, {group: {task id: `SimEnv` arguments}}, under the name `task`."""
-    names = {"state_names": STATE_NAMES, "action_names": ACTION_NAMES, "robot_type": "panda"}
-    return {
-        "type": "retovla_sim",
-        "task": task,
-        "fps": fps,
-        "control_mode": "delta",
-        "kwargs": {"envs": groups},
-    } | names
 
 
 def env_fns(task: str, n_envs: int, envs: dict[str, dict[int, dict]]) -> dict[str, dict[int, list]]:
