@@ -41,6 +41,19 @@ if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1; then
   fi
 fi
 
+# Chromium (Debian's package) opens the main job's report.html in the page test (tests/test_experiment.py,
+# through playwright of the dev extra; never `playwright install`); the test skips without it.
+if [ ! -x /usr/bin/chromium ]; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "setup.sh: installing Chromium (apt) for the report page's browser test"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null \
+      || echo "setup.sh: could not install Chromium; the report page's browser test will skip" >&2
+  else
+    echo "setup.sh: /usr/bin/chromium missing; install it (apt-get install chromium) for the report page's browser test" >&2
+  fi
+fi
+
 PY=$(find_python)
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv

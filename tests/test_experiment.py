@@ -349,3 +349,57 @@ def test_shifts_evaluate_the_same_checkpoints_on_the_same_starts_off_distributio
     assert summary["comparisons_shifted"]["camera"]["last"]["2"]["rows"]["overall"]["n"] == 2
     run_experiment(settings, out)  # the module's evaluations and report as the other tests read them
     assert "batch_size" not in json.loads((out / "eval" / "seed0" / "k0.json").read_text())["spec"]
+
+
+CHROMIUM = Path("/usr/bin/chromium")  # Debian's package (setup.sh installs it as root)
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+#: every <img> decoded, every <video> with its metadata (or an error), the page's state then
+PAGE_STATE = """() => ({
+  images: [...document.images].map(i => ({src: i.getAttribute("src"), width: i.naturalWidth, done: i.complete})),
+  videos: [...document.querySelectorAll("video")].map(v => ({
+    src: v.getAttribute("src"), duration: v.duration, error: v.error && v.error.code, ready: v.readyState})),
+  links: [...document.querySelectorAll("[src], [href]")].map(e => e.src || e.href),
+})"""
+LOADED = """() => [...document.images].every(i => i.complete)
+  && [...document.querySelectorAll("video")].every(v => v.readyState >= 1 || v.error)"""
+
+
+@pytest.mark.skipif(not CHROMIUM.is_file(), reason=f"no {CHROMIUM}: Debian's chromium (setup.sh installs it as root)")
+def test_report_page_opens_in_a_browser_with_every_image_and_video(minimal_run, tmp_path):
+    """Issue 37: report.html of the minimal run in headless Chromium: every plot decodes, every paired episode's
+    video plays (duration > 0), every reference is a file beside the page, no network; a screenshot is saved
+    (RETOVLA_PAGE_SCREENSHOT names where, else the test's folder)."""
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (the dev extra) is not installed")
+    report = minimal_run[2]
+    page_file = report.parent / "report.html"
+    videos = json.loads((report.parent / "summary.json").read_text())["video_pairs"]
+    assert videos["pairs"] and all(side["video"] for pair in videos["pairs"] for side in pair["sides"])
+    assert all(side["identical"] for pair in videos["pairs"] for side in pair["sides"])  # the recorded episodes
+    screenshot = Path(os.environ.get("RETOVLA_PAGE_SCREENSHOT", tmp_path / "report_page.png"))
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1200, "height": 900})
+            page.goto(page_file.as_uri())
+            page.wait_for_function(LOADED, timeout=30_000)
+            state = page.evaluate(PAGE_STATE)
+            page.screenshot(path=str(screenshot), full_page=True)
+        finally:
+            browser.close()
+    images = {i["src"] for i in state["images"]}
+    assert {"loss.png", "gate.png", "success_k2.png", "validation.png"} <= images
+    assert all(i["done"] and i["width"] > 0 for i in state["images"]), state["images"]
+    assert len(state["videos"]) == 2 * len(videos["pairs"])
+    assert all(v["error"] is None and v["duration"] > 0 for v in state["videos"]), state["videos"]
+    assert all(link.startswith(report.parent.as_uri() + "/") for link in state["links"]), state["links"]
+    for link in state["links"]:
+        assert (report.parent / link.removeprefix(report.parent.as_uri() + "/")).is_file(), link
+    assert screenshot.stat().st_size > 10_000

@@ -156,6 +156,8 @@ def test_cli_tables_puts_the_four_suites_in_one_table_ii(tmp_path, capsys):
     assert "| LIBERO-Spatial | Single spatial relations | 25.0% | 50.0% |" in text
     assert "| LIBERO-Goal | Goal-directed, global placement | 25.0% | 50.0% |" in text
     assert text.count("**Skill breakdown**") == 1 and (tmp_path / "libero_skills.png").is_file()
+    page = (tmp_path / "t.html").read_text()  # the same tables as a page, its figure beside it
+    assert "<td>LIBERO-Spatial</td>" in page and 'src="libero_skills.png"' in page
     # the rule on these four tasks: spatial/0 and /1 and goal/0 ("open the middle drawer") locate by place, goal/0
     # opens a drawer, goal/1 ("put the bowl on the stove") is a single pick-and-place
     for row in ("| Global & 3D Spatial Reasoning | 3 |", "| Local Precision | 1 |", "| Single pick-and-place | 1 |"):

@@ -92,7 +92,10 @@ def _tables(args: argparse.Namespace) -> None:
     baseline, candidate = [load_results(p) for p in args.baseline], [load_results(p) for p in args.candidate]
     text = comparison_tables(baseline, candidate, args.candidate_name, plots)
     if args.out:
+        from .page import render_markdown, write_page
+
         Path(args.out).write_text(text)
+        write_page(Path(args.out).with_suffix(".html"), "SmolVLA vs " + args.candidate_name, [render_markdown(text)])
     print(text)
 
 
@@ -135,6 +138,7 @@ def _run(args: argparse.Namespace) -> None:
             "device": args.device,
             "gpus": args.gpus,
             "train_threads": args.train_threads,
+            "video_pairs": args.video_pairs,
         }.items()
         if value is not None
     }
@@ -174,6 +178,7 @@ def _demo(args: argparse.Namespace) -> None:
         "device",
         "gpus",
         "train_threads",
+        "video_pairs",
     ):
         setattr(args, name, None)
     _run(args)
@@ -320,6 +325,14 @@ def _add_run(sub) -> None:
         help="torch threads of each training run on CPU (default 1: the result does not depend on the machine's "
         "cores, and cores/N runs train side by side); 0: torch's default, one per core",
     )
+    p.add_argument(
+        "--video-pairs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="per task, up to N discordant and N concordant test pairs re-run on video after the evaluations and "
+        "shown side by side in OUT/report/report.html (default: 2; 0: none)",
+    )
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_run)
 
@@ -451,7 +464,11 @@ def _add_tables(sub) -> None:
     p.add_argument("--baseline", nargs="+", required=True, help="evaluation JSON file(s) of the baseline (SmolVLA)")
     p.add_argument("--candidate", nargs="+", required=True, help="evaluation JSON file(s) of the candidate")
     p.add_argument("--candidate-name", default="RetoVLA", help="the candidate's column name (default: RetoVLA)")
-    p.add_argument("--out", default=None, help="also write the tables to this markdown file (their figures beside it)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="also write the tables to this markdown file (their figures beside it) and as a page (same name, .html)",
+    )
     p.set_defaults(func=_tables)
 
 

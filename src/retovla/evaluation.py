@@ -135,13 +135,19 @@ def eval_workers(workers: int | None, device: str) -> int:
 
 
 def evaluate_checkpoint(
-    suite, source: PolicySource, run, workers: int | None = None, shard: tuple[int, int] | None = None, pool=None
+    suite,
+    source: PolicySource,
+    run,
+    workers: int | None = None,
+    shard: tuple[int, int] | None = None,
+    pool=None,
+    batches: list | None = None,
 ) -> dict:
-    """Evaluate `source` on the suite's grid (`suite.batches(run)`), or on shard i of n of it (every n-th
-    batch from the i-th), in `workers` processes (`eval_workers`), or in the started `pool`
+    """Evaluate `source` on the suite's grid (`suite.batches(run)`, or `batches` of it), or on shard i of n of
+    it (every n-th batch from the i-th), in `workers` processes (`eval_workers`), or in the started `pool`
     (`parallel.EvalPool` of this suite, kept across evaluations); the result file's content."""
     source.check()
-    batches = suite.batches(run)
+    batches = suite.batches(run) if batches is None else batches
     if shard is not None:
         batches = batches[shard[0] :: shard[1]]
     workers = pool.workers if pool is not None else max(1, min(eval_workers(workers, source.device), len(batches)))

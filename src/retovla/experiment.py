@@ -11,7 +11,9 @@ under `out/` that is reused when it was finished with the same settings:
   eval/seed<s>/<arm>.json     the last checkpoint on the suite's held-out test starts  the file = done
   eval/seed<s>/<arm>_validation_step<N>.json   every saved checkpoint on the validation starts
   eval/seed<s>/<arm>_best.json the best checkpoint on validation, on the test starts (when it is not the last)
-  report/                     report.md, plots, config.json, commands.txt        always rewritten
+  eval/seed<s>/<arm>_videos.json the chosen test pairs' episodes re-run with videos (`retovla.pairs`)
+  report/                     report.md, report.html, plots, config.json, commands.txt   always rewritten
+  report/videos/              those episodes' videos, the page's side-by-side pairs
 
 An arm is a register count K and, for K > 0, a gate mode (`retovla.arms`): `k0`, `k2` (the paper's
 scalar gate), `k2_logit`, `k2_query` with `gates=("scalar", "logit", "query")`.
@@ -39,6 +41,7 @@ from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 from .arms import DEFAULT_GATE, Arm, plan_arms
 from .checkpoints import record_checkpoints
 from .evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
+from .pairs import batch_spec, record_pair_videos
 from .parallel import EvalPool
 from .records import check_data, data_listing_path
 from .suites import DataBudget, EvalRun, Suite, get_suite
@@ -83,6 +86,9 @@ class ExperimentSettings:
     # train side by side, cores // train_threads at a time (docs/performance.md, "Training throughput")
     train_threads: int = 1
     policy_extra: dict = field(default_factory=dict)
+    # per task, the test pairs (SmolVLA and each RetoVLA arm from one start) shown on video in report.html: up to
+    # this many discordant and as many concordant ones, re-run with videos after the evaluations (0: none)
+    video_pairs: int = 2
 
     def make_suite(self) -> Suite:
         return get_suite(self.suite, self.suite_options, self.tasks)
@@ -240,6 +246,8 @@ def preset(name: str, **overrides) -> ExperimentSettings:
     s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
     suite = s.make_suite()  # an unknown suite, task or option fails here, before anything runs
     s.arms()  # and so do unknown gate modes
+    if s.video_pairs < 0:
+        raise ValueError(f"video_pairs (--video-pairs) is a count of pairs per task, 0 for none; got {s.video_pairs}.")
     for shift in s.shifts:  # and shifts the suite does not offer
         suite.batches(s.eval_run(shift=shift))
     return s
@@ -381,9 +389,10 @@ def evaluate_run(
     run: EvalRun,
     fresh: bool = False,
     pool=None,
+    batches: list | None = None,
 ) -> dict:
-    """One checkpoint on one split, cached in `path` (reused when made with the same settings); in `pool`
-    (`parallel.EvalPool`) when given."""
+    """One checkpoint on one split (or on `batches` of its grid, with `run.videos`: `pairs.replay`), cached in
+    `path` (reused when made with the same settings); in `pool` (`parallel.EvalPool`) when given."""
     spec = {"checkpoint": checkpoint, "trained": record["command"], "episodes": run.episodes, "split": run.split}
     spec.update(n_action_steps=s.n_action_steps, episode_length=s.eval_episode_length, suite=suite.spec)
     spec["noise"] = "seeded per batch"  # the grid of `Suite.batches` (results before it seeded per task)
@@ -391,6 +400,8 @@ def evaluate_run(
         spec["shift"] = run.shift
     if run.batch_size != 1:  # the policy's noise is seeded per batch: another batch size, other episodes
         spec["batch_size"] = run.batch_size
+    if batches is not None:  # a re-run of some batches with videos (`pairs.replay`)
+        spec |= {"batches": batch_spec(batches), "videos": run.videos, "videos_dir": run.videos_dir}
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if same_spec(cached.get("spec", {}), spec):
@@ -401,7 +412,7 @@ def evaluate_run(
             "Restore the checkpoint, or pass --fresh to train again."
         )
     source = PolicySource(checkpoint, s.n_action_steps, s.device)
-    results = evaluate_checkpoint(suite, source, run, s.eval_workers, pool=pool)
+    results = evaluate_checkpoint(suite, source, run, s.eval_workers, pool=pool, batches=batches)
     results["spec"] = spec
     save_results(results, path)
     return results
@@ -487,5 +498,6 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
             evaluate_policy(s, suite, record, seed, arm.k, out, fresh, gate=arm.gate, pool=pool)
             for record, (seed, arm) in zip(records, plan, strict=True)
         ]
+        videos = record_pair_videos(s, suite, runs, out, fresh, pool)
     wall = time.perf_counter() - started
-    return write_report(s, suite, runs, out / "report", wall_s=wall, command=command, data=data)
+    return write_report(s, suite, runs, out / "report", wall_s=wall, command=command, data=data, videos=videos)

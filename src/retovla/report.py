@@ -17,6 +17,7 @@ from .checkpoints import recorded_gates
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
+from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
 from .stats import SE_LABEL, percent, percent_points
 from .training import LOG_LINE
 
@@ -591,11 +592,18 @@ def _write_files(s, runs: list[dict], folder: Path, command: str, data: Path, su
         "[config.json](config.json), every lerobot-train command line in [commands.txt](commands.txt), "
         "per-episode results in the run folder's `eval/` (`../eval/` from this report; `retovla records` copies it).",
         "",
+        "This report as a page, with the paired episodes' videos side by side: [report.html](report.html) (open it "
+        "from this folder; it links only to files beside it).",
+        "",
     ]
 
 
-def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
-    """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json."""
+def write_report(
+    s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path, videos: dict | None = None
+) -> Path:
+    """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json, and
+    report.html (`retovla.page`: report.md with the paired episodes' videos, `pairs.record_pair_videos`'s
+    `videos`, side by side)."""
     folder.mkdir(parents=True, exist_ok=True)
     base_k, others = 0, [arm for arm in s.arms() if arm.k]
     lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s, runs) + _gate_lines(s)
@@ -607,11 +615,17 @@ def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, comman
         lines += section
     if len(others) > 1:
         lines += ablation_section(comparisons, suite.tasks(), folder)
+    head, lines = lines, []
     lines += _checkpoint_section(suite, runs, base_k, others, folder, summary)
     lines += _shift_sections(s, suite, runs, base_k, others, summary)
     lines += _training_section(s, runs, folder)
     lines += _paper_scale_lines(s, suite)
+    videos = videos or {"pairs": []}
+    summary["video_pairs"] = videos
     lines += _write_files(s, runs, folder, command, data, summary)
+    intro, table = (pairs_intro(videos, s.video_pairs), pairs_markdown(videos)) if videos["pairs"] else ([], [])
     report = folder / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    report.write_text("\n".join(head + intro + table + lines) + "\n")
+    parts = [render_markdown("\n".join(head)), render_markdown("\n".join(intro)), pairs_html(videos)]
+    write_page(folder / "report.html", head[0].removeprefix("# "), [*parts, render_markdown("\n".join(lines))])
     return report
