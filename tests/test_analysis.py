@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from conftest import ACTION_DIM, CHUNK, flow_inputs, make_batch, policy_fields
+from conftest import ACTION_DIM, CHUNK, camera_key, flow_inputs, make_batch, policy_fields
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
 from retovla.analysis.attention import (
@@ -139,22 +139,95 @@ def test_register_noise(tiny_vlm):
     assert torch.equal(velocity(policy, batch, noise, time), reference)  # the hook is gone
 
 
-def test_analyze_reports_every_metric(tiny_vlm):
-    from retovla.analysis.run import FLOW_TIMES, GATE_VALUES, analyze
+@pytest.mark.parametrize("fast", [True, False])
+def test_flow_steps_follow_lerobots_euler_loop(tiny_vlm, fast):
+    """Every step of the policy's own sampling: x_1 = noise, x_(t+dt) = x_t + dt v_t, t = 1, 2/3, 1/3, the
+    chunk a_0 the last step gives, each step's own attention records; on both inference paths."""
+    from retovla.analysis.attention import flow_steps
 
-    assert 0.5 in FLOW_TIMES and len(FLOW_TIMES) >= 5  # the published grid (a short one here, for speed)
-    result = analyze(make_policy(tiny_vlm, gate_init=0.0), make_batch(with_action=False), times=(0.1, 0.5, 0.9))
-    assert set(result["gate_sweep_action_delta"]) == set(GATE_VALUES)
-    # Delta A at t = 0.5 (the *_action_delta keys) and per t of the grid, and their mean over the grid
-    assert set(result["action_delta_by_time"]) == {0.1, 0.5, 0.9} and result["action_dims"] == ACTION_DIM
-    over, by_t = result["action_delta_mean_over_times"], result["action_delta_by_time"]
-    assert over["noise"] == pytest.approx(sum(d["noise"] for d in by_t.values()) / 3)
-    assert by_t[0.5]["noise"] == result["noise_action_delta"] and by_t[0.1]["noise"] != by_t[0.9]["noise"]
-    assert result["gate_sweep_action_delta"][0.5] == pytest.approx(0.0, abs=1e-6)  # the learned sigmoid(g)
-    assert result["noise_action_delta"] > 0 and result["no_registers_action_delta"] > 0
-    assert result["masses"]["M_reg"] > 0 and result["velocity_norm"] > 0
-    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), make_batch(with_action=False), times=(0.5,))
-    assert base["masses"]["M_reg"] == 0.0 and "gate_sweep_action_delta" not in base
+    policy = make_policy(tiny_vlm, register_layers="all", fast_inference=fast)
+    obs, noise = make_batch(with_action=False), flow_inputs()[0]
+    with flow_steps(policy) as steps:
+        actions = policy.predict_action_chunk(obs, noise=noise)
+    n = policy.config.num_steps
+    assert len(steps) == n and [s["time"] for s in steps] == pytest.approx([1.0, 2 / 3, 1 / 3])
+    assert torch.equal(steps[0]["x_t"], noise)
+    for now, after in zip(steps, [*steps[1:], None], strict=True):
+        x = now["x_t"] + (-1.0 / n) * now["v_t"]  # LeRobot's update, dt = -1/n
+        assert torch.equal(x, after["x_t"]) if after else torch.equal(x[..., :ACTION_DIM], actions)
+        assert sorted(r["layer"] for r in now["records"]) == [1, 3]  # one record per cross-attention layer
+    assert "denoise_step" not in vars(policy.model) and policy.model.vlm_with_expert.attention_recorder is None
+    assert torch.equal(policy.predict_action_chunk(obs, noise=noise), actions)  # recording changed nothing
+
+
+def _analyze_noises(monkeypatch) -> list:
+    """Patches run.sample to keep the noise x_1 of every sampling run `analyze` makes."""
+    from retovla.analysis import run
+
+    noises, sample = [], run.sample
+
+    def recording(policy, batch, noise, size):
+        noises.append(noise.clone())
+        return sample(policy, batch, noise, size)
+
+    monkeypatch.setattr(run, "sample", recording)
+    return noises
+
+
+def test_analyze_reports_every_metric_along_the_sampling(tiny_vlm, monkeypatch):
+    from retovla.analysis.run import GATE_VALUES, analyze
+
+    noises = _analyze_noises(monkeypatch)
+    policy, obs = make_policy(tiny_vlm, gate_init=0.0), make_batch(batch_size=3, with_action=False)
+    result = analyze(policy, obs, batch_size=2)  # two parts of 2 and 1 frames
+    n = policy.config.num_steps
+    # the same x_1 for the policy, the 7 gate values, R_scene -> noise and no registers
+    assert len(noises) == 1 + len(GATE_VALUES) + 2 and all(torch.equal(x, noises[0]) for x in noises)
+    assert result["num_steps"] == n and result["flow_times"] == pytest.approx([1.0, 2 / 3, 1 / 3])
+    for key in ("masses_by_step", "maps_by_step", "velocity_norm_by_step", "action_delta_by_step"):
+        assert len(result[key]) == n, key
+    by_step, mean = result["action_delta_by_step"], result["action_delta"]
+    assert [d["step"] for d in by_step] == list(range(n)) and [d["time"] for d in by_step] == result["flow_times"]
+    # the averaged figures are the means of the per-step ones
+    for name in ("noise", "no_registers", "velocity_norm"):
+        assert mean[name] == pytest.approx(sum(d[name] for d in by_step) / n, rel=1e-12)
+        assert mean["all_dims"][name] == pytest.approx(sum(d["all_dims"][name] for d in by_step) / n, rel=1e-12)
+    assert mean["gate_sweep"][0.0] == pytest.approx(sum(d["gate_sweep"][0.0] for d in by_step) / n, rel=1e-12)
+    assert result["velocity_norm"] == pytest.approx(sum(result["velocity_norm_by_step"]) / n, rel=1e-12)
+    steps = result["masses_by_step"]
+    for layer in (None, 3):
+        for name in ("M_reg", "M_img", "M_img_renorm", "M_rest"):
+            pick = (lambda m: m[name]) if layer is None else (lambda m: m["layers"][layer][name])  # noqa: B023
+            assert pick(result["masses"]) == pytest.approx(sum(pick(m) for m in steps) / n, abs=1e-6)
+    for key in ("maps", "maps_renorm"):
+        per_step = torch.tensor([m[key][camera_key(0)]["mean"] for m in result["maps_by_step"]])
+        assert result[key][camera_key(0)]["mean"] == pytest.approx(per_step.mean(0).tolist(), abs=1e-6)
+    assert len(result["per_frame"]["M_img"]) == 3
+    assert sum(result["per_frame"]["M_img"]) / 3 == pytest.approx(result["masses"]["M_img"], abs=1e-6)
+    # the steps differ (x_t moves), and the interventions change v_t and the sampled chunk
+    assert len({m["M_img"] for m in steps}) == n and len({d["noise"] for d in by_step}) == n
+    assert set(mean["gate_sweep"]) == set(GATE_VALUES) and mean["gate_sweep"][0.5] == 0.0  # the learned sigmoid(g)
+    assert mean["noise"] > 0 and mean["no_registers"] > 0 and result["masses"]["M_reg"] > 0
+    final = result["final_action_delta"]
+    assert final["action_norm"] > 0 and final["noise"] > 0 and final["gate_sweep"][0.5] == 0.0
+    assert result["closed_gate"]["action_delta"] == mean["gate_sweep"][0.0] and result["closed_gate"]["M_reg"] > 0
+    reto_noise = noises.pop(0)
+    noises.clear()
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), obs)
+    assert base["masses"]["M_reg"] == 0.0 and "action_delta" not in base and len(base["masses_by_step"]) == n
+    assert len(noises) == 1 and torch.equal(noises[0], reto_noise)  # the baseline samples from the same x_1
+
+
+def test_analyze_is_reproducible_and_ignores_the_action_target(tiny_vlm):
+    """With the same noise two calls agree exactly; batch["action"] (the old t-slice's x_t) changes nothing."""
+    from retovla.analysis.run import analyze
+
+    policy, obs = make_policy(tiny_vlm, gate_init=1.0), make_batch(with_action=False)
+    first = analyze(policy, obs)
+    assert analyze(policy, obs) == first
+    for action in (torch.zeros(2, CHUNK, ACTION_DIM), 5 * torch.randn(2, CHUNK, ACTION_DIM)):
+        assert analyze(policy, obs | {"action": action}) == first
+    assert analyze(policy, obs, seed=1)["action_delta"] != first["action_delta"]  # other noise, other numbers
 
 
 def test_rollout_masses_per_episode_and_by_outcome(tiny_vlm):
@@ -191,7 +264,7 @@ def test_analysis_plots(tiny_vlm, tmp_path):
     from retovla.analysis.plots import plot_analysis
     from retovla.analysis.run import analyze
 
-    result = analyze(make_policy(tiny_vlm, register_layers="all"), make_batch(with_action=False), times=(0.5,))
+    result = analyze(make_policy(tiny_vlm, register_layers="all"), make_batch(with_action=False))
     result["rollouts"] = {
         "by_outcome": {
             "failure": {"episodes": 2, "M_reg_mean": 0.1, "M_reg_std": 0.01, "M_img_mean": 0.5, "M_img_std": 0.05}
@@ -268,28 +341,30 @@ def test_delta_image_mass_per_episode():
 
 
 def test_action_delta_ignores_the_untrained_action_rows(tiny_vlm, monkeypatch):
-    """LeRobot's loss trains the first A = action_feature dims only; Delta A must not see the other rows
-    of action_out_proj (they keep their random init), but must see a change of a real row."""
+    """LeRobot's loss trains the first A = action_feature dims only; Delta A must not read the other rows of
+    action_out_proj (they keep their random init), but must see a change of a real row. Along the sampling
+    those rows still move x_t's padded dims, which the next step reads: from step 1 on the policy acts otherwise."""
     from retovla.analysis import run
     from retovla.analysis.run import action_deltas
 
     monkeypatch.setattr(run, "GATE_VALUES", (0.0,))  # one gate value is enough here (speed)
     policy = make_policy(tiny_vlm, gate_init=1.0)
-    policy.eval()
     batch, noise = make_batch(), flow_inputs()[0]
-    before = action_deltas(policy, batch, noise, 0.5, size=2)
+    before = action_deltas(policy, batch, noise, size=2)
     proj = policy.model.action_out_proj
     with torch.no_grad():
         proj.weight[ACTION_DIM:] = 10 * torch.randn_like(proj.weight[ACTION_DIM:])
         proj.bias[ACTION_DIM:] = 10 * torch.randn_like(proj.bias[ACTION_DIM:])
-    padded = action_deltas(policy, batch, noise, 0.5, size=2)
+    padded = action_deltas(policy, batch, noise, size=2)
+    first, first_padded = before["by_step"][0], padded["by_step"][0]  # at x_1 = noise: the same inputs
     for key in ("velocity_norm", "gate_sweep", "noise", "no_registers"):
-        assert padded[key] == before[key]  # bit-identical
-    assert padded["all_dims"]["noise"] != before["all_dims"]["noise"]  # the old measure saw them
+        assert first_padded[key] == first[key]  # bit-identical
+    assert first_padded["all_dims"]["noise"] != first["all_dims"]["noise"]  # the old measure saw them
+    assert padded["by_step"][1]["noise"] != before["by_step"][1]["noise"]  # x_t's padded dims feed step 1
     with torch.no_grad():
         proj.weight[0] += 0.5 * torch.randn_like(proj.weight[0])
-    changed = action_deltas(policy, batch, noise, 0.5, size=2)
-    assert changed["noise"] != before["noise"] and changed["gate_sweep"][0.0] != before["gate_sweep"][0.0]
+    changed = action_deltas(policy, batch, noise, size=2)["by_step"][0]
+    assert changed["noise"] != first_padded["noise"] and changed["gate_sweep"][0.0] != first_padded["gate_sweep"][0.0]
 
 
 def _constructed(image: list[float], registers: list[float], k: int) -> dict:
@@ -357,16 +432,24 @@ def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
     from retovla.analysis.run import analyze, compare_with_baseline
 
     batch = make_batch(batch_size=3, with_action=False)
-    result = analyze(make_policy(tiny_vlm, gate_init=1.0), batch, times=(0.8,))
-    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), batch, times=(0.8,))
+    result = analyze(make_policy(tiny_vlm, gate_init=1.0), batch)
+    base = analyze(make_policy(tiny_vlm, num_register_tokens=0), batch)
     result |= {"checkpoint": "reto", "registers": 2, "baseline": base | {"checkpoint": "base", "registers": 0}}
     c = result["comparison"] = compare_with_baseline(result, base, episode_index=[0, 1, 2])
     # same seed, so the same weights but for the registers: the raw Delta is the softmax's share alone
     assert abs(c["renorm"]["delta_M_img"]) < 1e-5 < c["delta_M_img"]
-    assert set(result["action_delta_by_time"]) == {0.5, 0.8}  # t = 0.5 always, beside the grid
-    assert result["action_delta_mean_over_times"]["times"] == [0.8]
+    # per flow step: the baseline's M_img minus RetoVLA's, both sampled on the same steps
+    assert [d["time"] for d in c["by_step"]] == result["flow_times"] == base["flow_times"]
+    for d, b, r in zip(c["by_step"], base["masses_by_step"], result["masses_by_step"], strict=True):
+        assert d["delta_M_img"] == b["M_img"] - r["M_img"]
+        assert d["delta_M_img_renorm"] == b["M_img_renorm"] - r["M_img_renorm"]
     text = write_analysis_report(result, plot_analysis(result, tmp_path), tmp_path).read_text()
-    assert "mean over t ∈ {0.8}" in text and "Which supports the paper's reading" in text
+    assert "along the policy's own sampling" in text and "LeRobot's 3 Euler steps" in text and "t = 0.5" not in text
+    assert "ΔA, mean over the 3 flow steps" in text and "||a_0 - â_0||, the sampled chunks" in text
+    assert "Per flow step, ΔM_img (renormalised) over the layer average: t = 1: " in text
+    step_rows = [line for line in text.splitlines() if line.startswith(("| 0 | 1 |", "| 1 | 0.667 |", "| 2 | 0.333 |"))]
+    assert len(step_rows) == 6  # a row per step in the mass table and in the Delta A table
+    assert "Which supports the paper's reading" in text
     assert "Renormalised ΔM_img" in text and f"the {ACTION_DIM} action dimensions" in text
     # register_layers "last": the reading judges layer 3 on its own episode test, beside layer 1 without registers
     assert set(result["per_frame_layers"]) == {1, 3} and set(c["renorm"]["layer_tests"]) == {1, 3}
@@ -487,7 +570,7 @@ def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
     policy = make_policy(tiny_vlm, register_gate="query")
     with torch.no_grad():
         next(iter(policy.model.register_injection.gate.proj.values())).weight.normal_(0.0, 0.3)
-    result = analyze(policy, make_batch(with_action=False), times=(0.5,))
+    result = analyze(policy, make_batch(with_action=False))
     result |= {"checkpoint": "reto", "registers": 2, "rollouts": _traced(policy)[1]}
     saved = json.loads(json.dumps(result))["rollouts"]["gate_trace"]  # what analysis.json holds
     assert {"mode", "layers", "constant", "distance_available", "episodes", "vs_distance"} <= set(saved)
@@ -562,11 +645,10 @@ def test_reading_says_when_a_layer_without_registers_matches_the_injected_one():
 
 def _gate_result(closed_m_reg: float, closed_delta: float, removed: float, mode: str) -> dict:
     return {
-        "time": 0.5,
         "gate_mode": mode,
         "masses": {"M_reg": 0.0186},
         "closed_gate": {"M_reg": closed_m_reg, "M_img": 0.5, "action_delta": closed_delta},
-        "action_delta_by_time": {0.5: {"no_registers": removed}},
+        "action_delta": {"no_registers": removed},
     }
 
 

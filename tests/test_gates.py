@@ -186,9 +186,9 @@ def test_analysis_records_the_gate_mode(tiny_vlm, mode):
 
     policy = make_policy(tiny_vlm, register_layers="all", register_gate=mode)
     set_gate(policy, offset=0.0)  # sigmoid(0) = 0.5 is on the sweep's grid: the model as it is
-    result = analyze(policy, make_batch(with_action=False), times=(0.5,))
+    result = analyze(policy, make_batch(with_action=False))
     assert result["gate_mode"] == mode and result["gate"] == 0.5
-    sweep = result["gate_sweep_action_delta"]
+    sweep = result["action_delta"]["gate_sweep"]
     assert sweep[0.5] == pytest.approx(0.0, abs=1e-6) and sweep[0.0] > 1e-4 and sweep[1.0] > 1e-4
     closed = result["closed_gate"]
     if mode == "scalar":
@@ -196,7 +196,7 @@ def test_analysis_records_the_gate_mode(tiny_vlm, mode):
         return
     # a logit-form gate closed is exact: no register mass, the actions of the model without registers
     assert closed["M_reg"] == 0.0
-    assert closed["action_delta"] == pytest.approx(result["no_registers_action_delta"], abs=1e-6)
+    assert closed["action_delta"] == pytest.approx(result["action_delta"]["no_registers"], abs=1e-6)
     assert 0.0 < result["masses"]["gate"] < 1.0 and result["masses"]["M_reg"] > 0
     # the attention the recorder sees is the same on both inference paths
     policy.eval()

@@ -194,7 +194,7 @@ def _analyze(args: argparse.Namespace) -> None:
         suite=args.suite,
         episode_length=args.episode_length,
     )
-    summary = {k: result[k] for k in ("masses", "gate", "gate_sweep_action_delta", "noise_action_delta") if k in result}
+    summary = {k: result[k] for k in ("masses", "gate", "action_delta") if k in result}  # means over the flow steps
     if "comparison" in result:
         summary["delta_M_img"] = result["comparison"]["delta_M_img"]
     if "noise_rollouts" in result:

@@ -4,7 +4,8 @@
   M_reg = 1/(N_q H L) sum_l sum_h sum_i sum_{j in K_reg} alpha_ij^(l,h)     (register mass)
   M_img = same over j in K_img                                               (image mass)
   Delta M_img = M_img(baseline) - M_img(RetoVLA)
-  Delta A = || v_t - v_hat_t ||_2     (action delta at fixed noise and time)
+  Delta A = || v_t - v_hat_t ||_2     (action delta; here at each flow step of the policy's own sampling,
+                                      v_t and v_hat_t each on its own trajectory from the same noise x_1)
 
 Two choices of ours, not the paper's (issue 16):
   * Delta A is taken over the dataset's action dimensions only (config.action_feature.shape[0]), not
@@ -180,8 +181,9 @@ def action_dims(policy) -> int:
 
 
 def velocity(policy, batch: dict, noise: Tensor, time: Tensor, all_dims: bool = False) -> Tensor:
-    """v_t (B x chunk x A) of the flow-matching model at fixed noise (B x chunk x max_action_dim) and
-    time (B); with `all_dims` every output (B x chunk x max_action_dim), padded rows included."""
+    """v_t (B x chunk x A) of the training forward at fixed noise (B x chunk x max_action_dim) and time (B),
+    i.e. at x_t = t noise + (1 - t) batch["action"] (LeRobot's flow-matching input), not on the sampling
+    trajectory (`flow_steps`); with `all_dims` every output (B x chunk x max_action_dim), padded rows included."""
     seen = []
     handle = policy.model.action_out_proj.register_forward_hook(lambda m, a, out: seen.append(out.detach()))
     try:
@@ -190,6 +192,34 @@ def velocity(policy, batch: dict, noise: Tensor, time: Tensor, all_dims: bool = 
     finally:
         handle.remove()
     return seen[-1] if all_dims else seen[-1][..., : action_dims(policy)]
+
+
+@contextmanager
+def flow_steps(policy) -> Iterator[list[dict]]:
+    """Records every flow step of the policy's own sampling run inside the block, attention included.
+
+    LeRobot's Euler loop (`sample_actions`): x_1 = noise, x_{t+dt} = x_t + dt v_t with dt = -1/num_steps, so
+    t = 1, 1 - 1/n, ..., 1/n. v_t comes from the model's own `denoise_step` (either inference path). Per
+    step: {"time": t, "x_t": B x chunk x max_action_dim (the input of that step), "v_t": the same, "records":
+    that step's cross-attention records (`capture_cross_attention`)}.
+    """
+    model, steps = policy.model, []
+    step = model.denoise_step  # the class's bound method
+
+    def denoise_step(prefix_pad_masks, past_key_values, x_t, timestep):
+        first = len(records)
+        v_t = step(prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values, x_t=x_t, timestep=timestep)
+        time = timestep.reshape(-1)[0].item()
+        x_t, v = x_t.detach().clone(), v_t.detach().clone()
+        steps.append({"time": time, "x_t": x_t, "v_t": v, "records": records[first:]})
+        return v_t
+
+    with capture_cross_attention(policy) as records:
+        model.denoise_step = denoise_step
+        try:
+            yield steps
+        finally:
+            del model.denoise_step  # back to the class's method
 
 
 def action_delta(v: Tensor, v_hat: Tensor) -> float:

@@ -49,7 +49,7 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
     ax.legend(fontsize=8, loc="lower right")
     written.append(_save(fig, folder / "masses.png", plt))
 
-    if "gate_sweep_action_delta" in result:
+    if "action_delta" in result:
         written.append(_plot_gate(result, folder, plt))
 
     outcome = result.get("rollouts", {}).get("by_outcome", {})
@@ -81,21 +81,26 @@ def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) 
 
 
 def _plot_gate(result: dict, folder: Path, plt) -> Path:
-    """gate_sweep.png: Delta A over the action dimensions against the forced sigmoid(g) (Fig. 4c), at
-    t = result["time"] and averaged over the flow-time grid, with R_scene -> noise for each."""
-    over, t = result["action_delta_mean_over_times"], result["time"]
-    at_t = result["action_delta_by_time"][t]
+    """gate_sweep.png: Delta A over the action dimensions against the forced sigmoid(g) (Fig. 4c) along the
+    sampling, mean over the flow steps (bold, with R_scene -> noise) and at each step t (thin)."""
+    mean = result["action_delta"]
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
-    for d, style, name in ((at_t, "o-", f"t = {t:g}"), (over, "s--", f"mean over {len(over['times'])} t")):
+    n = result["num_steps"]
+    rows = [
+        (d, "-", 0.8, 0.4, f"gate sweep, each of {n} steps" if k == 0 else "_nolegend_")
+        for k, d in enumerate(result["action_delta_by_step"])
+    ]
+    for d, style, width, alpha, name in [*rows, (mean, "o-", 2.0, 1.0, f"gate sweep, mean over {n} steps")]:
         sweep = {float(k): v for k, v in d["gate_sweep"].items()}
-        line = ax.plot(sorted(sweep), [sweep[g] for g in sorted(sweep)], style, label=f"gate sweep, {name}")[0]
-        ax.axhline(d["noise"], color=line.get_color(), ls=":", label=f"R_scene -> noise, {name}")
+        xs = sorted(sweep)
+        line = ax.plot(xs, [sweep[g] for g in xs], style, lw=width, alpha=alpha, label=name)[0]
+    ax.axhline(mean["noise"], color=line.get_color(), ls=":", label="R_scene -> noise, mean over steps")
     ax.axvline(result["gate"], color="gray", ls="--", label=f"learned sigmoid(g) = {result['gate']:.3f}")
     ax.set_xlabel("sigmoid(g) forced to")
     ax.set_ylabel(f"ΔA = ||v - v_hat|| ({result['action_dims']} action dims)")
-    ax.set_title(f"Gate sweep (||v_t|| at t = {t:g}: {at_t['velocity_norm']:.2f})", fontsize=10)
+    ax.set_title(f"Gate sweep along the sampling (mean ||v_t||: {mean['velocity_norm']:.2f})", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6)
     return _save(fig, folder / "gate_sweep.png", plt)
 
 

@@ -12,44 +12,55 @@ def _f(x: float) -> str:
     return f"{x:.4f}"
 
 
+def _sampling(result: dict) -> str:
+    """How the analysis samples: the policy's own Euler steps from the same seeded noise (its flow times)."""
+    times = ", ".join(f"{t:.3g}" for t in result["flow_times"])
+    return (
+        f"along the policy's own sampling: from the same seeded noise x_1 (for every checkpoint and intervention), "
+        f"LeRobot's {result['num_steps']} Euler steps x_(t+dt) = x_t + dt v_t at t = {times}, x_t as the policy "
+        "computes it at each step"
+    )
+
+
 def _gate_section(result: dict) -> list[str]:
-    """Gate sweep, noise replacement and closed gate (Fig. 4c-d): Delta A at t = 0.5 and over t."""
-    at_t, over = result["action_delta_by_time"][result["time"]], result["action_delta_mean_over_times"]
-    everything, a = at_t["all_dims"], result["action_dims"]
-    times = ", ".join(f"{t:g}" for t in over["times"])
-    rows = [
-        (f"ΔA, t = {result['time']:g}", at_t),
-        (f"ΔA, mean over t ∈ {{{times}}}", over),
-        (f"ΔA, t = {result['time']:g}, all max_action_dim outputs (the measure before issue 16)", everything),
+    """Gate sweep, noise replacement and closed gate (Fig. 4c-d): Delta A along the sampling, mean over the flow
+    steps and per step, and the sampled chunks' difference."""
+    mean, final, a, n = result["action_delta"], result["final_action_delta"], result["action_dims"], result["num_steps"]
+    everything = mean["all_dims"]
+    rows = [  # (name, deltas, the norm they compare with)
+        (f"ΔA, mean over the {n} flow steps", mean, mean["velocity_norm"]),
+        ("ΔA, the same, all max_action_dim outputs (before issue 16)", everything, everything["velocity_norm"]),
+        ("||a_0 - â_0||, the sampled chunks (norm: ||a_0||)", final, final["action_norm"]),
     ]
-    sweep = at_t["gate_sweep"]
+    sweep = mean["gate_sweep"]
     lines = [
         "## Gate sweep and noise replacement (Fig. 4c-d)",
         "",
         f"Learned sigmoid(g) = {result['gate']:.5f}. Action delta ΔA = ||v_t - v̂_t||_2 per frame over the chunk and "
         f"the {a} action dimensions the loss trains (LeRobot's SmolVLA loss keeps the first {a} of max_action_dim "
-        "outputs; the other rows of action_out_proj keep their random init), mean over frames, at fixed noise and "
-        "flow time t. The t grid is ours (the paper states no t); gate_sweep.png draws t = "
-        f"{result['time']:g} and the mean over t.",
+        "outputs; the other rows of action_out_proj keep their random init), mean over frames, along the sampling "
+        "above: the policy as it is and each intervention take their own Euler steps from the same x_1, and v_t and "
+        "v̂_t are taken each at its own run's x_t. The paper states no t; gate_sweep.png draws the mean over the "
+        "steps and each step.",
         "",
-        "| | ||v_t|| | " + " | ".join(f"σ(g) = {float(k):g}" for k in sweep) + " | R_scene -> noise | no registers |",
+        "| | norm | " + " | ".join(f"σ(g) = {float(k):g}" for k in sweep) + " | R_scene -> noise | no registers |",
         "|---|---|" + "---|" * (len(sweep) + 2),
     ]
-    for name, d in rows:
+    for name, d, norm in rows:
         cells = " | ".join(_f(d["gate_sweep"][k]) for k in sweep)
-        lines.append(f"| {name} | {d['velocity_norm']:.3f} | {cells} | {_f(d['noise'])} | {_f(d['no_registers'])} |")
+        lines.append(f"| {name} | {norm:.3f} | {cells} | {_f(d['noise'])} | {_f(d['no_registers'])} |")
     lines += [
         "",
-        "Per flow time (action dimensions):",
+        "Per flow step (action dimensions):",
         "",
-        "| t | ||v_t|| | σ(g) = 0 | σ(g) = 1 | R_scene -> noise | no registers |",
+        "| step | t | ||v_t|| | σ(g) = 0 | σ(g) = 1 | R_scene -> noise | no registers |",
+        "|---|---|---|---|---|---|---|",
     ]
-    lines.append("|---|---|---|---|---|---|")
-    for t, d in result["action_delta_by_time"].items():
+    for d in result["action_delta_by_step"]:
         g = d["gate_sweep"]
         lines.append(
-            f"| {float(t):g} | {d['velocity_norm']:.3f} | {_f(g[0.0])} | {_f(g[1.0])} | {_f(d['noise'])} | "
-            f"{_f(d['no_registers'])} |"
+            f"| {d['step']} | {d['time']:.3g} | {d['velocity_norm']:.3f} | {_f(g[0.0])} | {_f(g[1.0])} | "
+            f"{_f(d['noise'])} | {_f(d['no_registers'])} |"
         )
     return [*lines, "", closed_gate_sentence(result), "", "![gate sweep](gate_sweep.png)", ""]
 
@@ -68,10 +79,10 @@ _CLOSED_HEADS = {  # (the closed gate keeps M_reg > 0, its Delta A equals the on
 
 
 def closed_gate_sentence(result: dict) -> str:
-    """The closed gate (sigmoid(g) = 0) against removing the registers, from its M_reg and its Delta A at t:
-    'differs' only when both differ from no registers, 'equivalent' only when both coincide."""
-    closed, t, mode = result["closed_gate"], result["time"], result.get("gate_mode", "scalar")
-    removed = result["action_delta_by_time"][t]["no_registers"]
+    """The closed gate (sigmoid(g) = 0) against removing the registers, from its M_reg and its Delta A (mean over
+    the flow steps): 'differs' only when both differ from no registers, 'equivalent' only when both coincide."""
+    closed, mode = result["closed_gate"], result.get("gate_mode", "scalar")
+    removed = result["action_delta"]["no_registers"]
     keeps, same = closed["M_reg"] > SIGN_TOL, _same_delta(closed["action_delta"], removed)
     mass = f"M_reg = {_f(closed['M_reg'])} of the attention (learned gate: {_f(result['masses']['M_reg'])})"
     if mode == "scalar" and keeps:  # eq. 2-3: K_reg = V_reg = 0, so register logits 0, not -inf
@@ -85,7 +96,8 @@ def closed_gate_sentence(result: dict) -> str:
     relation = "equals that of" if same else ("therefore differs from" if keeps else "differs from")
     end = ": on this checkpoint a closed gate is equivalent to no registers." if same and not keeps else "."
     return (
-        f"**{_CLOSED_HEADS[keeps, same]}** {how} Its ΔA at t = {t:g} ({_f(closed['action_delta'])}) {relation} "
+        f"**{_CLOSED_HEADS[keeps, same]}** {how} Its ΔA over the sampling ({_f(closed['action_delta'])}, mean over "
+        f"the flow steps) {relation} "
         f"removing the registers ({_f(removed)}){end}"
     )
 
@@ -268,6 +280,7 @@ def _comparison_section(result: dict) -> list[str]:
         "- RetoVLA's M_img if the registers only joined the softmax and the other logits were the baseline's: "
         + (expected or "no layer with registers")
         + ".",
+        *_step_delta_line(c.get("by_step", [])),
         "",
         reading(c, [layer for layer in reto_layers if reto_layers[layer]["M_reg"] > 0]),
         "",
@@ -285,14 +298,22 @@ def _comparison_section(result: dict) -> list[str]:
     return [*lines, "![delta image mass](delta_m_img.png)", ""]
 
 
+def _step_delta_line(by_step: list[dict]) -> list[str]:
+    """The layer average's raw and renormalised Delta M_img at each flow step (none without `by_step`)."""
+    if not by_step:
+        return []
+    cells = "; ".join(f"t = {d['time']:.3g}: {_f(d['delta_M_img'])} ({_f(d['delta_M_img_renorm'])})" for d in by_step)
+    return [f"- Per flow step, ΔM_img (renormalised) over the layer average: {cells}."]
+
+
 def _mass_section(result: dict, names: set[str]) -> list[str]:
-    """The setup line, the attention masses per layer (Fig. 4a-b) and, with rollouts, by episode outcome."""
+    """The setup line, the attention masses per layer and per flow step (Fig. 4a-b) and, with rollouts, by outcome."""
     m = result["masses"]
     lines = [
         f"# Register analysis of `{result['checkpoint']}` (K={result['registers']})",
         "",
-        f"{result['frames']} dataset frames spread over the dataset, fixed seeded noise. Attention masses and maps "
-        f"at flow time t = {result['time']}, one forward per frame; they follow the paper's appendix: the action "
+        f"{result['frames']} dataset frames spread over the dataset. Attention masses and maps {_sampling(result)}; "
+        "mean over the flow steps (per step below). They follow the paper's appendix: the action "
         "expert's cross-attention weights summed over the key group, averaged over queries, heads and layers. "
         "M_img / (1 - M_reg) is ours (issue 16): the image mass renormalised over the non-register keys, per "
         "query and head before that averaging, so the share the K register keys take through the softmax alone "
@@ -312,7 +333,7 @@ def _mass_section(result: dict, names: set[str]) -> list[str]:
         lines.append(f"| {layer} | {cells} |{extra}")
     if m["M_reg_injected"] and m["M_reg_injected"] != m["M_reg"]:
         lines += ["", f"M_reg over the injected layers only: {_f(m['M_reg_injected'])}."]
-    lines += ["", "![attention mass](masses.png)", ""]
+    lines += ["", *_step_mass_table(result), "", "![attention mass](masses.png)", ""]
     if "outcome.png" in names:
         lines += [
             "By outcome of held-out episodes (mean ± std over episodes):",
@@ -326,6 +347,23 @@ def _mass_section(result: dict, names: set[str]) -> list[str]:
             )
             lines.append(f"| {name} | {o['episodes']} | {cells} |")
         lines += ["", "![mass by outcome](outcome.png)", ""]
+    return lines
+
+
+def _step_mass_table(result: dict) -> list[str]:
+    """The masses (layer average) at each flow step; with a baseline sampled on the same steps, its M_img too."""
+    base = result.get("baseline", {})
+    same = base.get("flow_times") == result["flow_times"] and "masses_by_step" in base
+    lines = [
+        "Per flow step (layer average):",
+        "",
+        "| step | t | M_reg | M_img | M_img / (1 - M_reg) | M_rest |" + (" M_img baseline |" if same else ""),
+        "|---|---|---|---|---|---|" + ("---|" if same else ""),
+    ]
+    for k, (t, m) in enumerate(zip(result["flow_times"], result["masses_by_step"], strict=True)):
+        extra = f" {_f(base['masses_by_step'][k]['M_img'])} |" if same else ""
+        cells = " | ".join(_f(m[name]) for name in ("M_reg", "M_img", "M_img_renorm", "M_rest"))
+        lines.append(f"| {k} | {t:.3g} | {cells} |{extra}")
     return lines
 
 
@@ -442,14 +480,15 @@ def _maps_section(comparison: dict) -> list[str]:
                 f". Renormalised over the non-register keys: {lower} less; gained most: {_top(renorm['top_patches'])}"
             )
         lines.append(line)
-    return [*lines, "", "![attention maps](maps.png) (raw attention, the paper's definition)", ""]
+    caption = "(raw attention, the paper's definition; mean over the flow steps)"
+    return [*lines, "", f"![attention maps](maps.png) {caption}", ""]
 
 
 def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path:
     """Write folder/report.md from an `analyze_checkpoint` result and its plot paths."""
     names = {p.name for p in plots}
     lines = _mass_section(result, names)
-    if "gate_sweep_action_delta" in result:
+    if "action_delta" in result:
         lines += _gate_section(result)
     if "noise_rollouts" in result:
         lines += _noise_rollouts_section(result["noise_rollouts"])

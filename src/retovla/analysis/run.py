@@ -1,12 +1,13 @@
 """`retovla analyze`: the register analyses of a checkpoint over a LeRobot dataset's frames and rollouts.
 
-For N frames spread evenly over the dataset, at fixed flow-matching noise and time (seeded):
-attention masses M_reg / M_img / rest per layer and overall, per frame (Fig. 4a-b), the spatial
-attention map of every camera (Fig. 7a-b), the gate sweep's action delta for sigmoid(g) in [0, 1]
+For N frames spread evenly over the dataset, along the policy's own sampling (LeRobot's Euler steps from
+seeded noise x_1, the same noise for the baseline and every intervention; per flow step and averaged
+over the steps): attention masses M_reg / M_img / rest per layer and overall, per frame (Fig. 4a-b), the
+spatial attention map of every camera (Fig. 7a-b), the gate sweep's action delta for sigmoid(g) in [0, 1]
 (Fig. 4c), and the action delta when R_scene is replaced by Gaussian noise of matched statistics
-(Fig. 4d). With a baseline checkpoint: Delta M_img on the same frames, overall, per layer and per
-episode (Fig. 7f; its episode test also per layer), and the difference maps with the most increased
-patches (Fig. 7c-e). With rollouts: masses per held-out episode split by outcome, paired Delta M_img per
+(Fig. 4d). With a baseline checkpoint: Delta M_img on the same frames, overall, per layer, per flow step
+and per episode (Fig. 7f; its episode test also per layer), and the difference maps with the most
+increased patches (Fig. 7c-e). With rollouts: masses per held-out episode split by outcome, paired Delta M_img per
 episode, and the closed-loop success rate with R_scene replaced by noise against without (Fig. 4d), and
 the register gate per executed chunk against the gripper's distance to the object (issue 20; gate_trace.py).
 """
@@ -27,12 +28,12 @@ from .attention import (
     action_dims,
     attention_masses,
     capture_cross_attention,
+    flow_steps,
     gate_override,
     patch_attention,
     register_noise,
     sample_layer_masses,
     sample_masses,
-    velocity,
     without_registers,
 )
 from .gate_trace import GateTracer
@@ -40,9 +41,6 @@ from .maps import difference_maps, mean_maps, model_view
 
 # sigmoid(g) forced by the gate sweep; with register_gate="query" sigmoid(b_l), the tokens' gate offset
 GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
-FLOW_TIME = 0.5  # t of the masses, the maps and the t = 0.5 Delta A (a choice of ours; the paper gives no t)
-# Delta A is also averaged over this grid of flow times (ours; t = 1 is pure noise in LeRobot's a_t):
-FLOW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 SIGN_TOL = 1e-6  # |Delta M_img| below this counts as neither positive nor negative (float32 round-off)
 
 
@@ -67,128 +65,173 @@ def _chunks(batch: dict, size: int) -> Iterator[dict]:
         yield {k: v[start : start + size] if isinstance(v, Tensor | list) else v for k, v in batch.items()}
 
 
-def _velocity(policy, batch: dict, noise: Tensor, time: Tensor, size: int, all_dims: bool = False) -> Tensor:
-    """v_t of the whole batch (B x chunk x A, or x max_action_dim with `all_dims`), `size` frames at a time."""
-    parts = [
-        velocity(policy, part, noise[i : i + size], time[i : i + size], all_dims)
-        for i, part in zip(range(0, noise.shape[0], size), _chunks(batch, size), strict=True)
+def sample(policy, batch: dict, noise: Tensor, size: int) -> dict:
+    """The policy's own sampling (`predict_action_chunk`) of `batch` from x_1 = `noise` (B x chunk x
+    max_action_dim), `size` frames at a time, every flow step recorded (`flow_steps`).
+
+    Returns {"steps": per flow step k {"time": t_k, "x_t": B x chunk x max_action_dim (the step's input),
+    "v_t": the same, "parts": its attention records, one list per part of `size` frames}, "actions": the
+    sampled chunk a_0, B x chunk x A}. batch["action"], if there, is not read.
+    """
+    parts, actions = [], []
+    for i, part in zip(range(0, noise.shape[0], size), _chunks(batch, size), strict=True):
+        with flow_steps(policy) as steps:
+            actions.append(policy.predict_action_chunk(part, noise=noise[i : i + size]))
+        parts.append(steps)
+    steps = [
+        {
+            "time": by_part[0]["time"],
+            "x_t": torch.cat([s["x_t"] for s in by_part]),
+            "v_t": torch.cat([s["v_t"] for s in by_part]),
+            "parts": [s["records"] for s in by_part],
+        }
+        for by_part in zip(*parts, strict=True)
     ]
-    return torch.cat(parts)
+    return {"steps": steps, "actions": torch.cat(actions)}
 
 
-def _deltas(reference: Tensor, changed: dict[str, Tensor], sweep: dict[float, Tensor]) -> dict:
+def _maps(parts: list[list[dict]], cameras: list[str]) -> dict:
+    """{"maps", "maps_renorm"}: each camera's patch map (`patch_attention`, raw and renormalised), mean
+    over the frames of all parts (each part's records from one batch)."""
+    out = {}
+    for key, renormalised in (("maps", False), ("maps_renorm", True)):
+        per_part = [patch_attention(records, renormalised) for records in parts]  # part -> camera -> B x N_img
+        out[key] = mean_maps({c: torch.cat([m[i] for m in per_part]) for i, c in enumerate(cameras)})
+    return out
+
+
+def trajectory_attention(trajectory: dict, cameras: list[str]) -> dict:
+    """Masses and maps of a `sample` trajectory, averaged over its flow steps, and per step k (*_by_step).
+
+    masses: M_reg, M_img, M_rest, M_img_renorm per layer and overall (`attention_masses`); per_frame: the
+    same per frame (B lists, mean over layers and steps); per_frame_layers: {l: per_frame at layer l};
+    maps, maps_renorm: per camera (`_maps`).
+    """
+    steps = trajectory["steps"]
+    by_part = [[r for s in steps for r in s["parts"][j]] for j in range(len(steps[0]["parts"]))]
+    per_frame: dict[str, list] = defaultdict(list)
+    per_layer: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for records in by_part:
+        for name, values in sample_masses(records).items():
+            per_frame[name] += values.tolist()
+        for layer, masses in sample_layer_masses(records).items():
+            for name, values in masses.items():
+                per_layer[layer][name] += values.tolist()
     return {
-        "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),
+        "masses": attention_masses([r for records in by_part for r in records]),
+        "masses_by_step": [attention_masses([r for part in s["parts"] for r in part]) for s in steps],
+        "per_frame": dict(per_frame),
+        "per_frame_layers": {layer: dict(m) for layer, m in per_layer.items()},  # {l: {M_reg: [..], ...}}
+        **_maps(by_part, cameras),
+        "maps_by_step": [_maps(s["parts"], cameras) for s in steps],
+    }
+
+
+def _deltas(reference: Tensor, changed: dict[str, Tensor], sweep: dict[float, Tensor], norm: str = "velocity_norm"):
+    """{norm: mean ||reference||, "gate_sweep": {sigmoid(g): Delta A}, name: Delta A}; tensors B x chunk x dims."""
+    return {
+        norm: reference.flatten(1).norm(dim=1).mean().item(),
         "gate_sweep": {g: action_delta(reference, v) for g, v in sweep.items()},
         **{name: action_delta(reference, v) for name, v in changed.items()},
     }
 
 
-def action_deltas(policy, batch: dict, noise: Tensor, t: float, size: int, seed: int = 0) -> dict:
-    """Delta A (eq. Delta A) at flow time t of every intervention against the unchanged v_t, over the A
-    action dimensions: {"velocity_norm": mean ||v_t||, "gate_sweep": {sigmoid(g): Delta A}, "noise":
-    R_scene -> noise, "no_registers": registers removed, "all_dims": the same over all max_action_dim
-    outputs (the measure before issue 16; the padded rows are untrained)}."""
-    time = torch.full((noise.shape[0],), t)
+def _step_deltas(reference: dict, changed: dict[str, dict], sweep: dict[float, dict], dims: int | None) -> list:
+    """`_deltas` of v_k at each flow step k over the first `dims` outputs (None: all); every v_k is taken
+    on its own run's trajectory (`sample` results from the same noise)."""
 
-    def run() -> Tensor:  # B x chunk x max_action_dim
-        return _velocity(policy, batch, noise, time, size, all_dims=True)
+    def v(run: dict, k: int) -> Tensor:  # B x chunk x dims
+        return run["steps"][k]["v_t"][..., :dims]
 
-    reference = run()
-    sweep = {}
-    for value in GATE_VALUES:
-        with gate_override(policy, value):
-            sweep[value] = run()
-    with register_noise(policy, scale=1.0, seed=seed):
-        changed = {"noise": run()}
-    with without_registers(policy):
-        changed["no_registers"] = run()
-    a = action_dims(policy)
-    out = _deltas(
-        reference[..., :a], {k: v[..., :a] for k, v in changed.items()}, {g: v[..., :a] for g, v in sweep.items()}
-    )
-    return out | {"all_dims": _deltas(reference, changed, sweep)}
+    return [
+        _deltas(v(reference, k), {n: v(r, k) for n, r in changed.items()}, {g: v(r, k) for g, r in sweep.items()})
+        for k in range(len(reference["steps"]))
+    ]
 
 
-def mean_over_times(by_time: dict[float, dict]) -> dict:
-    """The `action_deltas` dicts of several flow times averaged entry by entry (the same keys)."""
-    n = len(by_time)
-    rows = list(by_time.values())
-    mean = {k: sum(r[k] for r in rows) / n for k in ("velocity_norm", "noise", "no_registers")}
-    mean["gate_sweep"] = {g: sum(r["gate_sweep"][g] for r in rows) / n for g in rows[0]["gate_sweep"]}
+def mean_over_steps(rows: list[dict]) -> dict:
+    """`_deltas` dicts of the flow steps averaged entry by entry (the same keys)."""
+    mean = {k: sum(r[k] for r in rows) / len(rows) for k in ("velocity_norm", "noise", "no_registers")}
+    mean["gate_sweep"] = {g: sum(r["gate_sweep"][g] for r in rows) / len(rows) for g in rows[0]["gate_sweep"]}
     return mean
 
 
-def _attention_pass(policy, batch: dict, noise: Tensor, batch_size: int) -> tuple[list, dict, dict, dict, Tensor]:
-    """One forward per frame at FLOW_TIME with the attention captured: (records, per-frame masses (mean
-    over layers), per-frame masses per layer, per-camera maps raw and renormalised, v_t B x chunk x A)."""
-    b = noise.shape[0]
-    time = torch.full((b,), FLOW_TIME)
-    cameras = list(policy.config.image_features)
-    records, per_frame, maps, reference = [], defaultdict(list), defaultdict(list), []
-    per_layer: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
-    for i, part in zip(range(0, b, batch_size), _chunks(batch, batch_size), strict=True):
-        with capture_cross_attention(policy) as part_records:
-            reference.append(velocity(policy, part, noise[i : i + batch_size], time[i : i + batch_size]))
-        records += part_records
-        for name, values in sample_masses(part_records).items():
-            per_frame[name] += values.tolist()
-        for layer, masses in sample_layer_masses(part_records).items():
-            for name, values in masses.items():
-                per_layer[layer][name] += values.tolist()
-        for renormalised in (False, True):
-            for c, m in enumerate(patch_attention(part_records, renormalised)):
-                maps[(cameras[c], renormalised)].append(m)
-    layers = {layer: dict(m) for layer, m in per_layer.items()}
-    return records, dict(per_frame), layers, maps, torch.cat(reference)
+def action_deltas(policy, batch: dict, noise: Tensor, size: int, seed: int = 0, reference: dict | None = None):
+    """Delta A (eq. Delta A) of every intervention against the policy as it is, along the sampling: every run
+    starts from the same x_1 = `noise` and follows its own Euler steps, and at step k Delta A = ||v_k - v̂_k||_2
+    per frame (A action dimensions), mean over frames.
+
+    Returns {"by_step": per step {"step": k, "time": t_k, "velocity_norm": mean ||v_k||, "gate_sweep":
+    {sigmoid(g): Delta A}, "noise": R_scene -> noise, "no_registers": registers removed, "all_dims": the same
+    over all max_action_dim outputs (the measure before issue 16; the padded rows are untrained)}, "mean": the
+    same averaged over the steps, "final": ||a_0 - â_0|| of the sampled chunks, "closed_gate": {M_reg, M_img}
+    of the sigmoid(g) = 0 run}. `reference`: the unchanged run (`sample`), if already made.
+    """
+    reference = sample(policy, batch, noise, size) if reference is None else reference
+    sweep = {}
+    for value in GATE_VALUES:
+        with gate_override(policy, value):
+            sweep[value] = sample(policy, batch, noise, size)
+    with register_noise(policy, scale=1.0, seed=seed):
+        changed = {"noise": sample(policy, batch, noise, size)}
+    with without_registers(policy):
+        changed["no_registers"] = sample(policy, batch, noise, size)
+    a = action_dims(policy)
+    on_a, on_all = _step_deltas(reference, changed, sweep, a), _step_deltas(reference, changed, sweep, None)
+    by_step = [
+        {"step": k, "time": s["time"], **d, "all_dims": e}
+        for k, (s, d, e) in enumerate(zip(reference["steps"], on_a, on_all, strict=True))
+    ]
+    final = _deltas(
+        reference["actions"],
+        {n: r["actions"] for n, r in changed.items()},
+        {g: r["actions"] for g, r in sweep.items()},
+        norm="action_norm",
+    )
+    closed = attention_masses([r for s in sweep[0.0]["steps"] for part in s["parts"] for r in part])
+    return {
+        "by_step": by_step,
+        "mean": mean_over_steps(on_a) | {"all_dims": mean_over_steps(on_all)},
+        "final": final,
+        "closed_gate": {"M_reg": closed["M_reg"], "M_img": closed["M_img"]},
+    }
 
 
-def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16, times: tuple[float, ...] = FLOW_TIMES) -> dict:
-    """Masses, maps, gate sweep and noise replacement for one preprocessed observation batch.
+def analyze(policy, batch: dict, seed: int = 0, batch_size: int = 16) -> dict:
+    """Masses, maps, gate sweep and noise replacement for one preprocessed observation batch, measured along
+    the policy's own sampling (`sample`) from seeded noise x_1: the same x_1 for every checkpoint of the same
+    chunk_size and max_action_dim, and for every intervention.
 
-    Masses and maps at t = FLOW_TIME; Delta A over the A action dimensions at FLOW_TIME (the
-    *_action_delta keys) and averaged over `times` (action_delta_mean_over_times).
+    Per flow step k (the *_by_step keys, in sampling order t = 1, 1 - 1/n, ..., 1/n) and averaged over
+    the steps (masses, per_frame, maps, velocity_norm, action_delta); final_action_delta: of the sampled chunks.
     """
     b = batch["observation.state"].shape[0]
     g = torch.Generator().manual_seed(seed)
-    noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)
-    # velocity() runs the training forward, which needs an action target; its value does not enter v_t
-    batch = {**batch, "action": torch.zeros(b, policy.config.chunk_size, policy.config.action_feature.shape[0])}
-    records, per_frame, per_frame_layers, maps, reference = _attention_pass(policy, batch, noise, batch_size)
-    cameras = list(policy.config.image_features)
+    noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=g)  # x_1
+    reference = sample(policy, batch, noise, batch_size)
+    a = action_dims(policy)
+    norms = [s["v_t"][..., :a].flatten(1).norm(dim=1).mean().item() for s in reference["steps"]]  # ||v_k||
     result = {
         "frames": b,
-        "time": FLOW_TIME,
-        "action_dims": action_dims(policy),
-        "masses": attention_masses(records),
-        "per_frame": per_frame,
-        "per_frame_layers": per_frame_layers,  # the same per layer l: {l: {M_reg: [..], ...}}
-        "maps": mean_maps({c: torch.cat(maps[(c, False)]) for c in cameras}),
-        "maps_renorm": mean_maps({c: torch.cat(maps[(c, True)]) for c in cameras}),
-        "velocity_norm": reference.flatten(1).norm(dim=1).mean().item(),  # the scale of Delta A
+        "num_steps": len(reference["steps"]),
+        "flow_times": [s["time"] for s in reference["steps"]],
+        "action_dims": a,
+        **trajectory_attention(reference, list(policy.config.image_features)),
+        "velocity_norm": sum(norms) / len(norms),  # the scale of Delta A
+        "velocity_norm_by_step": norms,
     }
     if policy.model.register_injection is None:
         return result
+    deltas = action_deltas(policy, batch, noise, batch_size, seed, reference)
     result["gate"] = policy.register_gate.item()
     result["gate_mode"] = policy.config.register_gate  # what "gate" and the sweep's values are (gate_override)
-    with gate_override(policy, 0.0), capture_cross_attention(policy) as gate_records:
-        _velocity(policy, batch, noise, torch.full((b,), FLOW_TIME), batch_size)
-    closed = attention_masses(gate_records)
-    by_time = {t: action_deltas(policy, batch, noise, t, batch_size, seed) for t in sorted({*times, FLOW_TIME})}
-    at_t = by_time[FLOW_TIME]
-    result["gate_sweep_action_delta"] = at_t["gate_sweep"]
-    result["noise_action_delta"] = at_t["noise"]
-    result["no_registers_action_delta"] = at_t["no_registers"]
-    result["action_delta_by_time"] = by_time
-    result["action_delta_mean_over_times"] = {"times": list(times)} | mean_over_times({t: by_time[t] for t in times})
+    result["action_delta"] = deltas["mean"]
+    result["action_delta_by_step"] = deltas["by_step"]
+    result["final_action_delta"] = deltas["final"]
     # eq. 2-3 with sigmoid(g) = 0: register logits 0, not -inf, so the registers keep mass (M_reg below)
     # and the other weights shrink; the actions differ from those without registers. With a logit-form
-    # gate ("logit", "query") closed is exact: M_reg = 0 and action_delta = no_registers_action_delta.
-    result["closed_gate"] = {
-        "M_reg": closed["M_reg"],
-        "M_img": closed["M_img"],
-        "action_delta": at_t["gate_sweep"][0.0],
-    }
+    # gate ("logit", "query") closed is exact: M_reg = 0 and its Delta A = action_delta["no_registers"].
+    result["closed_gate"] = deltas["closed_gate"] | {"action_delta": deltas["mean"]["gate_sweep"][0.0]}
     return result
 
 
@@ -239,14 +282,28 @@ def image_mass_delta(reto: dict, baseline: dict, episode_index: list[int], key: 
     }
 
 
+def step_mass_delta(reto: dict, baseline: dict) -> list[dict]:
+    """Delta M_img and renormalised Delta M_img (layer average) at each flow step k, {"time": t_k, ...};
+    [] unless both were sampled on the same flow times (masses_by_step)."""
+    if "masses_by_step" not in reto or reto.get("flow_times") != baseline.get("flow_times"):
+        return []
+    pairs = zip(reto["flow_times"], baseline["masses_by_step"], reto["masses_by_step"], strict=True)
+    return [
+        {"time": t, "delta_M_img": b["M_img"] - r["M_img"], "delta_M_img_renorm": b["M_img_renorm"] - r["M_img_renorm"]}
+        for t, b, r in pairs
+    ]
+
+
 def compare_with_baseline(reto: dict, baseline: dict, episode_index: list[int]) -> dict:
     """The paper's Delta M_img = M_img(baseline) - M_img(RetoVLA) (top-level keys, `image_mass_delta`),
-    the same for M_img_renorm ("renorm"), the softmax-only expectation of RetoVLA's M_img per layer,
-    M_img(baseline) x (1 - M_reg(RetoVLA)) ("softmax_only_M_img"), and the difference maps with their
-    most increased patches (Fig. 7c-e), raw ("maps") and renormalised ("maps_renorm")."""
+    the same for M_img_renorm ("renorm"), both per flow step ("by_step", `step_mass_delta`), the
+    softmax-only expectation of RetoVLA's M_img per layer, M_img(baseline) x (1 - M_reg(RetoVLA))
+    ("softmax_only_M_img"), and the difference maps with their most increased patches (Fig. 7c-e), raw
+    ("maps") and renormalised ("maps_renorm")."""
     base_layers = baseline["masses"]["layers"]
     return image_mass_delta(reto, baseline, episode_index) | {
         "renorm": image_mass_delta(reto, baseline, episode_index, "M_img_renorm"),
+        "by_step": step_mass_delta(reto, baseline),
         "softmax_only_M_img": {
             layer: base_layers[layer]["M_img"] * (1 - m["M_reg"])
             for layer, m in reto["masses"]["layers"].items()
@@ -305,7 +362,10 @@ def analyze_checkpoint(
         base_result = analyze(base, base_pre(dict(observations)))
         result["baseline"] = {"checkpoint": str(baseline), "registers": base.config.num_register_tokens} | {
             k: base_result[k]
-            for k in ("masses", "per_frame", "per_frame_layers", "maps", "maps_renorm", "velocity_norm")
+            for k in (
+                *("masses", "masses_by_step", "per_frame", "per_frame_layers", "maps", "maps_renorm"),
+                *("num_steps", "flow_times", "velocity_norm"),
+            )
         }
         result["comparison"] = compare_with_baseline(result, base_result, raw["episode_index"])
     if rollouts:
