@@ -581,6 +581,8 @@ def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
     text = write_analysis_report(result, paths, tmp_path).read_text()
     assert "## Register gate along episodes" in text and "Spearman's rho of the gate against the distance" in text
     assert "![gate vs distance](gate_vs_distance.png)" in text
+    page = (tmp_path / "report.html").read_text()  # the same markdown as a page, its figures beside it
+    assert "<h2>Register gate along episodes (issue 20)</h2>" in page and '<img src="gate_vs_distance.png"' in page
     # the query gate closed is a bias of -inf: no register mass, the actions without registers
     assert result["closed_gate"]["M_reg"] == 0.0
     assert "A closed gate is the same as removing the registers." in text and "not the baseline" not in text

@@ -351,6 +351,84 @@ def test_shifts_evaluate_the_same_checkpoints_on_the_same_starts_off_distributio
     assert "batch_size" not in json.loads((out / "eval" / "seed0" / "k0.json").read_text())["spec"]
 
 
+def test_plan_pairs_takes_per_task_the_first_discordant_and_concordant_starts():
+    """Issue 37: up to `limit` pairs of each kind per task, over the training seeds in order, paired on (task,
+    start) with SmolVLA's episode of the same seed."""
+    from retovla.arms import Arm
+    from retovla.pairs import plan_pairs
+
+    def run(seed, k, t, u=()):  # the outcomes of task t's starts 100, 101, ... and of task u's
+        episodes = [{"task": "t", "start": 100 + i, "success": bool(w)} for i, w in enumerate(t)]
+        episodes += [{"task": "u", "start": 100 + i, "success": bool(w)} for i, w in enumerate(u)]
+        return {"seed": seed, "k": k, "eval": {"episodes": episodes}}
+
+    runs = [
+        run(0, 0, [1, 0, 1, 0], [1]),
+        run(0, 2, [1, 1, 0, 0], [1]),
+        run(1, 0, [0, 0, 0, 0]),
+        run(1, 2, [1, 0, 0, 0]),
+    ]
+    chosen = plan_pairs(runs, Arm(2), 1)
+    got = [(p["seed"], p["task"], p["start"], p["kind"], p["outcomes"]) for p in chosen]
+    assert got == [
+        (0, "t", 100, "concordant", [True, True]),
+        (0, "t", 101, "discordant", [False, True]),
+        (0, "u", 100, "concordant", [True, True]),
+    ]
+
+    def picked(limit, kind):
+        return [
+            (p["seed"], p["start"]) for p in plan_pairs(runs, Arm(2), limit) if (p["task"], p["kind"]) == ("t", kind)
+        ]
+
+    assert picked(2, "discordant") == [(0, 101), (0, 102)]
+    assert picked(3, "discordant") == [(0, 101), (0, 102), (1, 100)]  # the next seed's where the first has too few
+    assert picked(2, "concordant") == [(0, 100), (0, 103)]
+    assert {p["arm"] for p in chosen} == {"k2"}
+
+
+def test_main_job_records_the_paired_episodes_on_video(minimal_run):
+    """Issue 37: the minimal run's test pairs re-run on video give the recorded episodes; report.md lists them
+    with links that resolve, and report.html is report.md rendered (the same tables) with the two videos side by
+    side."""
+    import re
+
+    from retovla.page import PAIRS_TITLE, render_markdown
+    from retovla.pairs import video_frames
+
+    settings, out, report = minimal_run
+    folder = report.parent
+    videos = json.loads((folder / "summary.json").read_text())["video_pairs"]
+    episodes = {k: json.loads((out / "eval" / "seed0" / f"{k}.json").read_text())["episodes"] for k in ("k0", "k2")}
+    # the minimal run has 2 test starts on its one task: each is a pair, discordant or concordant
+    assert sorted(p["start"] for p in videos["pairs"]) == [e["start"] for e in episodes["k0"]]
+    for pair in videos["pairs"]:
+        recorded = [next(e for e in episodes[k] if e["start"] == pair["start"])["success"] for k in ("k0", "k2")]
+        assert pair["outcomes"] == recorded and pair["kind"] == (
+            "discordant" if len(set(recorded)) == 2 else "concordant"
+        )
+        for side, arm in zip(pair["sides"], ("k0", "k2"), strict=True):
+            assert side["arm"] == arm and side["identical"] and side["success"] == side["recorded"]
+            assert side["video"].startswith(f"videos/seed0/{arm}/")
+            assert 0 < side["steps"] == video_frames(folder / side["video"]) <= settings.eval_episode_length
+        assert pair["sides"][0]["gate"] is None and 0 < pair["sides"][1]["gate"] < 1
+    assert (out / "eval" / "seed0" / "k2_videos.json").is_file()
+    text = report.read_text()
+    assert PAIRS_TITLE in text and "| Task | Training seed | Start | Pair | SmolVLA | RetoVLA (K=2) |" in text
+    for link in re.findall(r"\(\[video\]\((.+?)\)\)", text):
+        assert (folder / link).is_file(), link
+    assert len(re.findall(r"\[video\]", text)) == 2 * len(videos["pairs"])
+    page = (folder / "report.html").read_text()
+    tables = re.findall(r"<table>.*?</table>", render_markdown(text), re.DOTALL)
+    pairs_table = [t for t in tables if "<th>Training seed</th>" in t]
+    assert len(pairs_table) == 1 and len(tables) > 3
+    for table in tables:  # every table of report.md, as markdown renders it; the pairs as videos instead
+        assert (table in page) != (table in pairs_table), table[:200]
+    sources = re.findall(r'<video src="([^"]+)"', page)
+    assert sorted(sources) == sorted(side["video"] for pair in videos["pairs"] for side in pair["sides"])
+    assert "http" not in "".join(re.findall(r'(?:src|href)="([^"]+)"', page))
+
+
 CHROMIUM = Path("/usr/bin/chromium")  # Debian's package (setup.sh installs it as root)
 CHROMIUM_ARGS = [
     "--headless",

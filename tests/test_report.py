@@ -73,6 +73,51 @@ def test_report_sections_from_synthetic_runs(synthetic_report):
     assert set(summary["comparisons"]) == {"2", "4"}
 
 
+def test_report_page_shows_each_pair_side_by_side_and_marks_a_rerun_that_differs(synthetic_report, tmp_path):
+    """Issue 37: the pairs of `pairs.record_pair_videos` in report.md (a table linking the videos) and in
+    report.html (the two videos side by side, in the order SmolVLA, RetoVLA); a re-run whose outcome is not the
+    recorded one is said and marked, and the page is report.md's markdown rendered, every other table the same."""
+    import re
+
+    from retovla.page import render_markdown
+
+    _, runs = synthetic_report
+    s = preset("minimal", suite="metaworld:spatial-mini", seeds=(0,))
+    side = {"arm": "k0", "label": "SmolVLA", "identical": True, "gate": None}
+    pairs = [
+        {"arm": "k2", "seed": 0, "task": "drawer-close-v3", "start": 1_000_003, "kind": "discordant"}
+        | {
+            "sides": [
+                side | {"recorded": False, "success": False, "steps": 57, "video": "videos/a.mp4"},
+                side
+                | {"arm": "k2", "label": "RetoVLA (K=2)", "recorded": True, "success": False, "identical": False}
+                | {"steps": 100, "video": "videos/b.mp4", "gate": 0.512341},
+            ]
+        },
+        {"arm": "k2", "seed": 0, "task": "drawer-close-v3", "start": 1_000_004, "kind": "concordant"}
+        | {"sides": [side | {"recorded": True, "success": None, "identical": None, "steps": None, "video": None}] * 2},
+    ]
+    videos = {"pairs": pairs, "seconds": 90.0, "errors": []}
+    (tmp_path / "data").mkdir()
+    chosen = [r for r in runs if r["seed"] == 0 and r["k"] in (0, 2)]
+    report = write_report(s, s.make_suite(), chosen, tmp_path / "r", 120.0, "retovla run", tmp_path / "data", videos)
+    text = report.read_text()
+    assert "checkpoint choice on validation 0.0 min, the paired episodes on video 1.5 min (total 4.5 min)" in text
+    assert "1 of 2 re-runs did not give the recorded outcome (marked). Recording them took 90.0 s" in text
+    assert (
+        "| drawer-close-v3 | 0 | 1000003 | discordant | failure, 57 steps ([video](videos/a.mp4)) | success, 100 "
+        "steps (the video's re-run gave failure), sigmoid(g) 0.51234 ([video](videos/b.mp4)) |"
+    ) in text
+    assert "| drawer-close-v3 | 0 | 1000004 | concordant | success | success |" in text
+    page = (report.parent / "report.html").read_text()
+    discordant = page[page.index('<div class="pair discordant">') : page.index('<div class="pair concordant">')]
+    assert re.findall(r'<video src="([^"]+)"', discordant) == ["videos/a.mp4", "videos/b.mp4"]
+    assert "<span class=differs>the video's re-run gave failure</span>" in discordant
+    assert page.count("<p>no video</p>") == 2 and page.count("<video ") == 2
+    tables = re.findall(r"<table>.*?</table>", render_markdown(text), re.DOTALL)
+    assert sum(table not in page for table in tables) == 1  # the pairs' table: videos on the page instead
+
+
 def test_report_states_the_papers_se_and_the_detectable_difference(synthetic_report):
     text = synthetic_report[0].read_text()
     assert "| **MSR** (mean ± SE over tasks, as the paper's Tables III-IV; [95% CI] of all episodes) |" in text

@@ -400,8 +400,8 @@ def evaluate_run(
         spec["shift"] = run.shift
     if run.batch_size != 1:  # the policy's noise is seeded per batch: another batch size, other episodes
         spec["batch_size"] = run.batch_size
-    if batches is not None:  # a re-run of some batches with videos (`pairs.replay`)
-        spec |= {"batches": batch_spec(batches), "videos": run.videos, "videos_dir": run.videos_dir}
+    if batches is not None:  # a re-run of some batches with videos (`pairs.replay`; where they go changes nothing)
+        spec |= {"batches": batch_spec(batches), "videos": run.videos}
     if path.is_file() and not fresh:
         cached = json.loads(path.read_text())
         if same_spec(cached.get("spec", {}), spec):

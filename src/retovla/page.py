@@ -73,8 +73,17 @@ def outcome(side: dict, html: bool = False) -> str:
 def pairs_intro(videos: dict, limit: int) -> list[str]:
     """What the pairs are, whether every re-run gave the recorded outcome, and what recording them took."""
     sides = [side for pair in videos["pairs"] for side in pair["sides"]]
-    differ = [side for side in sides if side["success"] is not None and side["success"] != side["recorded"]]
-    same = [side for side in sides if side["identical"]]
+    rerun = [side for side in sides if side["success"] is not None]  # none where the checkpoint was gone
+    differ = [side for side in rerun if side["success"] != side["recorded"]]
+    same = [side for side in rerun if side["identical"]]
+    if not rerun:
+        verdict = "None of them could be re-run."
+    elif differ:
+        verdict = f"{len(differ)} of {len(rerun)} re-runs did not give the recorded outcome (marked)."
+    else:
+        verdict = f"Every re-run ({len(rerun)}) gave the recorded outcome" + (
+            " and the recorded episode record (summed reward too)." if len(same) == len(rerun) else "."
+        )
     lines = [
         PAIRS_TITLE,
         "",
@@ -83,19 +92,13 @@ def pairs_intro(videos: dict, limit: int) -> list[str]:
         "same policy noise: the batch of the test grid that holds it) re-run with LeRobot's video rendering after "
         "the evaluations (`--video-pairs N`; 0: none). Outcomes are the recorded ones; steps are the video's "
         "frames; sigmoid(g) is RetoVLA's checkpoint gate (for the query gate the mean over layers of sigmoid(b_l); "
-        "per-step traces are `retovla analyze --rollouts`'s). "
-        + (
-            f"{len(differ)} of {len(sides)} re-runs did not give the recorded outcome (marked)."
-            if differ
-            else f"Every re-run ({len(sides)}) gave the recorded outcome"
-            + (" and the recorded episode record (summed reward too)." if len(same) == len(sides) else ".")
-        )
-        + f" Recording them took {videos['seconds']:.1f} s when they ran.",
+        f"per-step traces are `retovla analyze --rollouts`'s). {verdict} Recording them took "
+        f"{videos['seconds']:.1f} s when they ran.",
         "",
     ]
     if videos["errors"]:
         lines += [f"No videos of some pairs: {' '.join(videos['errors'])}", ""]
-    if sides and all(side["video"] is None for side in sides):
+    if rerun and all(side["video"] is None for side in rerun):
         lines += ["This suite's evaluation renders no video; the pairs are listed without.", ""]
     return lines
 

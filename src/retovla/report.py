@@ -402,8 +402,9 @@ def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float, runs: list
         f"Machine: {machine.describe()}; {platform.system()}, device {s.device}. Time of the phases when they "
         f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min{_side_by_side(runs)}, "
         "evaluation "
-        f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min "
-        f"(total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
+        f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min"
+        + (f", the paired episodes on video {phase_s['videos'] / 60:.1f} min" if phase_s.get("videos") else "")
+        + f" (total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
         f"{wall_s / 60:.1f} min (finished phases are reused).",
         "",
         "What trains: the whole model, VLM included, identically for both policies. SmolVLA freezes the VLM "
@@ -605,8 +606,10 @@ def write_report(
     report.html (`retovla.page`: report.md with the paired episodes' videos, `pairs.record_pair_videos`'s
     `videos`, side by side)."""
     folder.mkdir(parents=True, exist_ok=True)
+    videos = videos or {"pairs": [], "seconds": 0.0, "errors": []}
     base_k, others = 0, [arm for arm in s.arms() if arm.k]
-    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s, runs) + _gate_lines(s)
+    phase_s = _phase_seconds(runs, data) | {"videos": videos["seconds"]}
+    lines = _header_lines(s, suite, phase_s, wall_s, runs) + _gate_lines(s)
     summary: dict = {"settings": asdict(s), "wall_s": wall_s, "comparisons": {}}
     comparisons = {}
     for arm in others:
@@ -620,7 +623,6 @@ def write_report(
     lines += _shift_sections(s, suite, runs, base_k, others, summary)
     lines += _training_section(s, runs, folder)
     lines += _paper_scale_lines(s, suite)
-    videos = videos or {"pairs": []}
     summary["video_pairs"] = videos
     lines += _write_files(s, runs, folder, command, data, summary)
     intro, table = (pairs_intro(videos, s.video_pairs), pairs_markdown(videos)) if videos["pairs"] else ([], [])

@@ -1,10 +1,12 @@
-"""report.md of `retovla analyze`: every number of analysis.json that the paper reports, and the plots."""
+"""report.md of `retovla analyze`: every number of analysis.json that the paper reports, and the plots (and
+report.html, the same markdown as a page)."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
+from ..page import render_markdown, write_page
 from .run import SIGN_TOL  # |Delta M_img| (and a mass) below this counts as 0: float32 round-off
 
 
@@ -485,7 +487,8 @@ def _maps_section(comparison: dict) -> list[str]:
 
 
 def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path:
-    """Write folder/report.md from an `analyze_checkpoint` result and its plot paths."""
+    """Write folder/report.md from an `analyze_checkpoint` result and its plot paths, and the same markdown as
+    a page beside it (report.html, `retovla.page`)."""
     names = {p.name for p in plots}
     lines = _mass_section(result, names)
     if "action_delta" in result:
@@ -500,4 +503,5 @@ def write_analysis_report(result: dict, plots: list[Path], folder: Path) -> Path
         lines += _maps_section(result.get("comparison", {}))
     path = folder / "report.md"
     path.write_text("\n".join(lines))
+    write_page(folder / "report.html", "retovla analyze", [render_markdown(path.read_text())])
     return path

@@ -202,11 +202,15 @@ class Suite(ABC):
         `<run.videos_dir or videos>/<task>/start<start>`; `episode` records with the seed and sum_reward."""
         from ..evaluation import eval_batch
 
+        done = eval_batch(policy, preprocessor, postprocessor, vec, batch.start, None, *self.batch_videos(batch, run))
+        return [episode(batch.task, e["seed"], e["success"], sum_reward=float(e["sum_reward"])) for e in done]
+
+    def batch_videos(self, batch: Batch, run: EvalRun) -> tuple[int, Path | None]:
+        """(videos, folder) of `batch` for LeRobot's `eval_policy`: how many of its episodes are among the task's
+        first `run.videos`, saved under `<run.videos_dir or videos>/<task>/start<start>` (None: no videos)."""
         index = batch.start - self.first_start(run)  # this batch's first episode within its task
         videos = min(batch.count, max(0, run.videos - index))
-        videos_dir = None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
-        done = eval_batch(policy, preprocessor, postprocessor, vec, batch.start, None, videos, videos_dir)
-        return [episode(batch.task, e["seed"], e["success"], sum_reward=float(e["sum_reward"])) for e in done]
+        return videos, None if not videos else Path(run.videos_dir or "videos") / batch.task / f"start{batch.start}"
 
     @abstractmethod
     def protocol(self, policy, run: EvalRun) -> dict:

@@ -103,7 +103,8 @@ class LiberoSuite(Suite):
         return run.image_size or image_size_for_policy(policy), run.episode_length or max_steps(self.selection)
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
-        """One `eval_policy` call on `batch.count` envs of the task, from init states start, start + 1, ..."""
+        """One `eval_policy` call on `batch.count` envs of the task, from init states start, start + 1, ..., the
+        task's first `run.videos` episodes saved as videos (`Suite.batch_videos`: LeRobot renders the first camera)."""
         from .evaluation import check_init_states, rollout_batch, vector_env
 
         fixed = run.split == "test"  # validation: random placement seeds, never the benchmark's init states
@@ -113,7 +114,8 @@ class LiberoSuite(Suite):
         key = (task_id, batch.count, *self._horizon(policy, run), fixed)
         fast = self.options.fast_render
         vec = self._envs.get(key, lambda: vector_env(self.selection, task_id, batch.count, key[2], fast, key[3], fixed))
-        done = rollout_batch(policy, preprocessor, postprocessor, vec, batch.start)
+        videos = self.batch_videos(batch, run)
+        done = rollout_batch(policy, preprocessor, postprocessor, vec, batch.start, None, *videos)
         return [episode(batch.task, state, won, task_id=task_id) for state, won in done]
 
     def protocol(self, policy, run: EvalRun) -> dict:

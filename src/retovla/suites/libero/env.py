@@ -105,6 +105,11 @@ class _FastRendering:
         self._make_current()
         return super().step(action)
 
+    def render(self):
+        """LeRobot's frame of the first camera (its videos), read from this env's own context."""
+        self._make_current()
+        return super().render()
+
     def reset(self, seed=None, **kwargs):
         if self.init_state_from_seed and seed is not None:
             self.init_state_id = int(seed)

@@ -41,14 +41,16 @@ def check_init_states(first: int, episodes: int) -> None:
         )
 
 
-def rollout_batch(policy, preprocessor, postprocessor, vec, start: int, env_processors=None) -> list[tuple[int, bool]]:
+def rollout_batch(
+    policy, preprocessor, postprocessor, vec, start: int, env_processors=None, videos: int = 0, videos_dir=None
+) -> list[tuple[int, bool]]:
     """`vec.num_envs` episodes (`retovla.evaluation.eval_batch`), env j reset with seed `start + j`: from init
     state `start + j` (envs made with init states) or from LIBERO's random placement with that seed (the
-    validation split). `env_processors`: LeRobot's LIBERO env processors (identity; None: identity).
-    Returns (the start it really began from, success) per episode."""
+    validation split), the first `videos` saved under `videos_dir`. `env_processors`: LeRobot's LIBERO env
+    processors (identity; None: identity). Returns (the start it really began from, success) per episode."""
     from ...evaluation import eval_batch
 
-    done = eval_batch(policy, preprocessor, postprocessor, vec, start, env_processors)
+    done = eval_batch(policy, preprocessor, postprocessor, vec, start, env_processors, videos, videos_dir)
     envs = [env.unwrapped for env in vec.envs]
     fixed = envs[0].init_states
     states = [env.used_init_states[-1] if fixed else start + j for j, env in enumerate(envs)]
