@@ -439,15 +439,18 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
-#: every <img> decoded, every <video> with its metadata (or an error), the page's state then
+#: the page's images, videos (duration from their metadata, or an error) and references
 PAGE_STATE = """() => ({
   images: [...document.images].map(i => ({src: i.getAttribute("src"), width: i.naturalWidth, done: i.complete})),
   videos: [...document.querySelectorAll("video")].map(v => ({
     src: v.getAttribute("src"), duration: v.duration, error: v.error && v.error.code, ready: v.readyState})),
   links: [...document.querySelectorAll("[src], [href]")].map(e => e.src || e.href),
 })"""
+PAIRS_BOTTOM = """() => 16 + Math.max(...[...document.querySelectorAll(".pairs")].map(
+  e => e.getBoundingClientRect().bottom + window.scrollY))"""
+#: every <img> decoded, every <video> with its first frame (or an error)
 LOADED = """() => [...document.images].every(i => i.complete)
-  && [...document.querySelectorAll("video")].every(v => v.readyState >= 1 || v.error)"""
+  && [...document.querySelectorAll("video")].every(v => v.readyState >= 2 || v.error)"""
 
 
 @pytest.mark.skipif(not CHROMIUM.is_file(), reason=f"no {CHROMIUM}: Debian's chromium (setup.sh installs it as root)")
@@ -466,10 +469,15 @@ def test_report_page_opens_in_a_browser_with_every_image_and_video(minimal_run, 
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 1200, "height": 900})
+            requests = []  # every URL the page asked for: none off its folder
+            page.on("request", lambda request: requests.append(request.url))
             page.goto(page_file.as_uri())
             page.wait_for_function(LOADED, timeout=30_000)
             state = page.evaluate(PAGE_STATE)
-            page.screenshot(path=str(screenshot), full_page=True)
+            bottom = page.evaluate(PAIRS_BOTTOM)  # the page from its title to the last paired videos
+            page.screenshot(
+                path=str(screenshot), full_page=True, clip={"x": 0, "y": 0, "width": 1200, "height": bottom}
+            )
         finally:
             browser.close()
     images = {i["src"] for i in state["images"]}
@@ -478,6 +486,7 @@ def test_report_page_opens_in_a_browser_with_every_image_and_video(minimal_run, 
     assert len(state["videos"]) == 2 * len(videos["pairs"])
     assert all(v["error"] is None and v["duration"] > 0 for v in state["videos"]), state["videos"]
     assert all(link.startswith(report.parent.as_uri() + "/") for link in state["links"]), state["links"]
+    assert requests and all(url.startswith(report.parent.as_uri() + "/") for url in requests), requests
     for link in state["links"]:
         assert (report.parent / link.removeprefix(report.parent.as_uri() + "/")).is_file(), link
     assert screenshot.stat().st_size > 10_000

@@ -233,6 +233,14 @@ def test_main_job_libero_preset_end_to_end(tmp_path):
     validation = sorted((tmp_path / "eval" / "seed0").glob("k2_validation_step*.json"))
     assert validation and all(json.loads(f.read_text())["episodes"][0]["start"] == 500_000 for f in validation)
     assert "random placement" in json.loads(validation[0].read_text())["protocol"]["init_states"]
+    # the test pair on video (issue 37): both policies' episode from init state 0, re-run as it was recorded
+    (pair,) = json.loads((report.parent / "summary.json").read_text())["video_pairs"]["pairs"]
+    assert (pair["task"], pair["start"]) == ("libero_spatial/0", 0)
+    assert all(side["identical"] and (report.parent / side["video"]).is_file() for side in pair["sides"])
+    assert (
+        'src="videos/seed0/k2/libero_spatial/0/start0/eval_episode_0.mp4"'
+        in (report.parent / "report.html").read_text()
+    )
 
 
 def test_two_envs_in_one_process_each_render_their_own_scene():

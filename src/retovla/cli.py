@@ -538,7 +538,7 @@ def _add_analyze(sub) -> None:
         "masses per held-out episode by outcome, the closed-loop success with and without register noise, and the "
         "register gate per executed chunk against the gripper's distance to the object (gate_trace.png, "
         "gate_vs_distance.png, Spearman's rho; Meta-World gives the distance). "
-        "Writes analysis.json, PNG plots and report.md to --out.",
+        "Writes analysis.json, PNG plots, report.md and report.html (the same, as a page) to --out.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), RetoVLA or SmolVLA")
     p.add_argument("--dataset", required=True, help="LeRobotDataset folder whose frames are analysed")

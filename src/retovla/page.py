@@ -90,7 +90,8 @@ def pairs_intro(videos: dict, limit: int) -> list[str]:
         f"Per task, up to {limit} discordant test pairs (one policy solved the start, the other did not) and up to "
         f"{limit} concordant ones, of the last checkpoints: each policy's episode from that start (same env seed, "
         "same policy noise: the batch of the test grid that holds it) re-run with LeRobot's video rendering after "
-        "the evaluations (`--video-pairs N`; 0: none). Outcomes are the recorded ones; steps are the video's "
+        "the evaluations (`--video-pairs N`; 0: none). A start is the env seed the episode began from (LIBERO: "
+        "its init state); outcomes are the recorded ones; steps are the video's "
         "frames; sigmoid(g) is RetoVLA's checkpoint gate (for the query gate the mean over layers of sigmoid(b_l); "
         f"per-step traces are `retovla analyze --rollouts`'s). {verdict} Recording them took "
         f"{videos['seconds']:.1f} s when they ran.",
