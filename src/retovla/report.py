@@ -199,7 +199,7 @@ def plot_success(cmp: dict, tasks: list[str], arm: Arm, path: Path) -> None:
 
     labels = [*tasks, "overall"]
     x = np.arange(len(labels))
-    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.8))
+    fig, ax = plt.subplots(figsize=(max(6.5, 1.6 * len(labels) + 2), 3.8))  # wide enough for the title
     for offset, (rate, ci, name) in enumerate([("base_rate", "base_ci", "SmolVLA"), ("new_rate", "new_ci", arm.label)]):
         rates = np.array([cmp["rows"][t][rate] for t in labels])
         low = np.array([cmp["rows"][t][ci][0] for t in labels])
