@@ -36,6 +36,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import RetoVLAPolicy
+from lerobot_policy_retovla.registers import GATES
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 IMAGE, STATE, ACTION = 64, 4, 4
@@ -200,7 +201,7 @@ def train(policy, data: dict, args) -> dict:
 def token_gates(policy, batch: dict) -> dict | None:
     """Query gate: the spread of the per-token gates sigmoid(w_l . x_i + b_l) over a batch's action tokens
     (training forward at a random flow time); None for the other modes."""
-    if policy.config.register_gate != "query":
+    if not GATES[policy.config.register_gate].per_token:
         return None
     from retovla.analysis.attention import capture_cross_attention
 
@@ -258,7 +259,7 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=10)
     parser.add_argument("--lr", type=float, default=5e-4, help="optimizer_lr (the main job's)")
     parser.add_argument("--scales", default="1,100", help="register_gate_lr_scale values, comma-separated")
-    parser.add_argument("--gate", default="scalar", choices=["scalar", "logit", "query"])
+    parser.add_argument("--gate", default="scalar", choices=list(GATES))
     parser.add_argument("--samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="1: on shared cores more threads only wait")

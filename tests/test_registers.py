@@ -1,6 +1,7 @@
 """The paper's modules on their own (torch only): aggregator (eq. 1), gate, injection (eq. 2-3)."""
 
 import math
+import re
 
 import pytest
 import torch
@@ -159,3 +160,53 @@ def test_logit_bias_multiplies_the_register_weights_by_the_gate():
     assert torch.allclose(weights, unnormalised / unnormalised.sum(-1, keepdim=True), atol=1e-6)
     assert torch.allclose(weights[0, 1, :3], logits[0, 1, :3].softmax(-1), atol=1e-7) and (weights[0, 1, 3:] == 0).all()
     assert torch.equal(register_logit_bias(torch.tensor(-0.5), mask, 2)[..., 3:], torch.full((1, 2, 2), -0.5))
+
+
+def test_a_gate_mode_is_one_class_registered_in_gates(monkeypatch):
+    """Issue 36 item 4: a new mode is its class in GATES; the injection, the config, the arms and a checkpoint's
+    gate reading take it from there (here sigmoid(g) / 2 in K_reg, V_reg)."""
+    from lerobot_policy_retovla import RetoVLAConfig
+    from lerobot_policy_retovla.registers import GATES
+    from retovla.arms import Arm
+    from retovla.checkpoints import gate_offset_names
+
+    class HalfGate(RegisterGate):
+        mode = "half"
+
+        def forward(self):
+            return super().forward() / 2
+
+    monkeypatch.setitem(GATES, "half", HalfGate)
+    torch.manual_seed(0)
+    injection = RegisterInjection(8, num_kv_heads=2, head_dim=4, layers=[0, 2], gate="half")
+    r_scene = torch.randn(3, 2, 8)
+    out = injection(r_scene)
+    k = injection.k_proj["2"](r_scene).view(3, 2, 2, 4)
+    assert injection.mode == "half" and isinstance(injection.gate, HalfGate)
+    assert torch.allclose(out[2][0], 0.25 * k)  # sigmoid(0) / 2
+    assert injection.log_gate(2, torch.randn(3, 5, 8)) is None  # in K_reg, V_reg: no logit bias
+    assert injection.gate.offset_parameters() == [injection.gate.logit]
+    assert RetoVLAConfig(register_gate="half").register_gate == "half"
+    assert Arm(2, "half").name == "k2_half"
+    assert gate_offset_names().fullmatch("model.register_injection.gate.logit")
+    monkeypatch.delitem(GATES, "half")
+    with pytest.raises(ValueError, match="register_gate must be one of"):
+        RetoVLAConfig(register_gate="half")
+
+
+@pytest.mark.parametrize("mode", ["scalar", "logit", "query"])
+def test_each_gate_modes_class_says_how_it_acts(mode):
+    """in_values: eq. 2-3 (K_reg, V_reg scaled, no logit bias); per_token: a gate per query token; the offset
+    parameters are found by the class's OFFSET_NAMES in the injection's state dict."""
+    from lerobot_policy_retovla.registers import GATES
+
+    injection = RegisterInjection(8, num_kv_heads=2, head_dim=4, layers=[1, 3], gate=mode, expert_dim=6)
+    gate = injection.gate
+    assert type(gate) is GATES[mode] and gate.in_values == (mode == "scalar") and gate.per_token == (mode == "query")
+    bias = injection.log_gate(3, torch.randn(2, 5, 6))
+    assert (bias is None) == gate.in_values
+    if bias is not None:
+        assert bias.shape == ((2, 5, 1) if gate.per_token else ())
+    names = {n for n, p in gate.named_parameters() if any(p is q for q in gate.offset_parameters())}
+    assert names == {n for n, _ in gate.named_parameters() if re.fullmatch(GATES[mode].OFFSET_NAMES, n)}
+    assert names == ({"proj.1.bias", "proj.3.bias"} if mode == "query" else {"logit"})

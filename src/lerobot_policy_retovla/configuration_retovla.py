@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from .registers import GATE_MODES
+from .registers import GATES
 from .vlm_home import resolve_vlm_name
 
 REGISTER_LAYER_CHOICES = ("last", "all")
@@ -98,9 +98,9 @@ class RetoVLAConfig(SmolVLAConfig):
             raise ValueError(f"num_register_tokens must be an integer >= 0 (0 = the SmolVLA baseline); got {k!r}.")
         if not (isinstance(self.gate_init, int | float) and math.isfinite(self.gate_init)):
             raise ValueError(f"gate_init must be a finite number (sigmoid(g) at init); got {self.gate_init!r}.")
-        if self.register_gate not in GATE_MODES:
+        if self.register_gate not in GATES:
             raise ValueError(
-                f"register_gate must be one of {', '.join(map(repr, GATE_MODES))} ('scalar' is the paper's gate, "
+                f"register_gate must be one of {', '.join(map(repr, GATES))} ('scalar' is the paper's gate, "
                 f"'logit' and 'query' are described in docs/gates.md); got {self.register_gate!r}."
             )
         scale = self.register_gate_lr_scale

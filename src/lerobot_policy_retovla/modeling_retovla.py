@@ -195,7 +195,7 @@ class RetoVLAFlowMatching(VLAFlowMatching):
         patches = torch.cat(features, dim=1)  # P: B x (cameras * N_img) x D_vlm
         valid = torch.cat([m[:, None].expand(-1, f.shape[1]) for m, f in zip(img_masks, features, strict=True)], 1)
         vlm.register_kv = self.register_injection(self.spatial_aggregator(patches, valid))
-        if self.register_injection.mode != "scalar":
+        if not self.register_injection.gate.in_values:  # "logit", "query": a bias on the register logits
             vlm.register_log_gate = self.register_injection.log_gate
         return prefix
 
@@ -322,11 +322,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
         """The gate's offset: [g] ("scalar", "logit") or every layer's b_l ("query"); [] for K = 0. The
         parameters that `register_gate_lr_scale` gives their own learning rate."""
         injection = self.model.register_injection
-        if injection is None:
-            return []
-        if injection.mode == "query":
-            return [proj.bias for proj in injection.gate.proj.values()]
-        return [injection.gate.logit]
+        return [] if injection is None else injection.gate.offset_parameters()
 
     def get_optim_params(self):
         """SmolVLA's (every parameter, one group); with register_gate_lr_scale != 1, a second AdamW group

@@ -6,7 +6,7 @@ Symbols follow RetoVLA (section METHOD):
   R_scene = Attention(Q=R_init, K=P, V=P)                         (eq. 1)
   K_final = [K_vlm ; sigmoid(g) K_reg],  V_final = [V_vlm ; sigmoid(g) V_reg]   (eq. 2, 3)
 
-`register_gate` chooses how the gate acts (issue 20; "scalar" is the paper's eq. 2-3):
+`register_gate` chooses how the gate acts (issue 20; "scalar" is the paper's eq. 2-3), one `Gate` class each (`GATES`):
   scalar  K_reg, V_reg scaled by sigmoid(g). sigmoid(g) = 0 leaves the register logits at 0, not -inf.
   logit   log sigmoid(g) added to the register keys' logits, K_reg and V_reg unscaled: the registers'
           softmax weights are multiplied by sigmoid(g) before renormalising, so g -> -inf is K = 0 exactly.
@@ -16,11 +16,11 @@ Symbols follow RetoVLA (section METHOD):
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
-GATE_MODES = ("scalar", "logit", "query")
 
 
 class SpatialContextAggregator(nn.Module):
@@ -60,17 +60,52 @@ class SpatialContextAggregator(nn.Module):
         return r_scene.masked_fill(empty[:, None, None], 0.0)  # ...and is then zeroed
 
 
-class RegisterGate(nn.Module):
-    """The learnable gate g of eq. 2-3; the registers enter scaled by sigmoid(g) ("scalar"), or their
-    logits are shifted by log sigmoid(g) ("logit", see `log`).
+class Gate(nn.Module):
+    """A gate mode (`register_gate`): how sigmoid(g) of eq. 2-3, or a gate like it, weighs the registers.
 
-    `override` (a float in [0, 1], or None) replaces sigmoid(g) for analysis (the paper's gate sweep).
+    One class per mode, registered in `GATES`: its parameters and `build`, whether it scales K_reg, V_reg
+    (`in_values`, eq. 2-3) or biases the register logits (`log`), whether it differs per query token
+    (`per_token`), and which of its parameters are its offset (`offset_parameters`; `OFFSET_NAMES` finds them in
+    a checkpoint's state dict). Calling it gives the value the training log shows. `override` (in [0, 1], or
+    None) replaces the gate's offset for analysis (the paper's gate sweep).
     """
+
+    mode: ClassVar[str]
+    in_values: ClassVar[bool] = False  # True: eq. 2-3, sigmoid(g) K_reg, sigmoid(g) V_reg; False: a logit bias
+    per_token: ClassVar[bool] = False  # one value per checkpoint: a rollout's trace of it is constant
+    OFFSET_NAMES: ClassVar[str]  # regex of the offset parameters' names under the gate module
+    override: float | None
+
+    @classmethod
+    def build(cls, init: float, layers: list[int], expert_dim: int | None) -> Gate:
+        """The gate of a model whose injected layers are `layers` and whose expert is `expert_dim` wide."""
+        raise NotImplementedError
+
+    def log(self, layer: int, hidden: Tensor) -> Tensor:
+        """The logit-form gate of `layer` for queries with normed hidden states `hidden` (B x Q x D_exp)."""
+        raise NotImplementedError
+
+    def offset_parameters(self) -> list[nn.Parameter]:
+        """The parameters `register_gate_lr_scale` gives their own learning rate."""
+        raise NotImplementedError
+
+
+class RegisterGate(Gate):
+    """The learnable gate g of eq. 2-3 ("scalar", the paper's): K_reg and V_reg enter scaled by sigmoid(g).
+    sigmoid(g) = 0 leaves the register logits at 0, not -inf."""
+
+    mode: ClassVar[str] = "scalar"
+    in_values: ClassVar[bool] = True
+    OFFSET_NAMES: ClassVar[str] = r"logit"  # g
 
     def __init__(self, init: float = 0.0):
         super().__init__()
         self.logit = nn.Parameter(torch.tensor(float(init)))  # g
         self.override: float | None = None
+
+    @classmethod
+    def build(cls, init: float, layers: list[int], expert_dim: int | None) -> RegisterGate:
+        return cls(init)
 
     def forward(self) -> Tensor:
         if self.override is not None:
@@ -84,8 +119,20 @@ class RegisterGate(nn.Module):
             return torch.as_tensor(self.override, dtype=self.logit.dtype, device=self.logit.device).log()
         return F.logsigmoid(self.logit)
 
+    def offset_parameters(self) -> list[nn.Parameter]:
+        """[g]."""
+        return [self.logit]
 
-class QueryGate(nn.Module):
+
+class LogitGate(RegisterGate):
+    """The "logit" gate (ours, issue 20): log sigmoid(g) added to the register keys' logits, K_reg and V_reg unscaled:
+    the registers' softmax weights are multiplied by sigmoid(g) before renormalising, so g -> -inf is K = 0."""
+
+    mode: ClassVar[str] = "logit"
+    in_values: ClassVar[bool] = False  # the scalar gate's g, applied as log sigmoid(g) on the logits
+
+
+class QueryGate(Gate):
     """Selective gate ("query"): sigmoid(w_l . x_i + b_l) for expert query token i at injected layer l.
 
     x_i is the token's normed hidden state (B x Q x D_exp, the input of the layer's q_proj). One gate per
@@ -98,6 +145,10 @@ class QueryGate(nn.Module):
     of this mode (0: closed for every token, 1: open for every token, sigmoid(b_l): the model as is).
     """
 
+    mode: ClassVar[str] = "query"
+    per_token: ClassVar[bool] = True
+    OFFSET_NAMES: ClassVar[str] = r"proj\.\d+\.bias"  # every layer's b_l
+
     def __init__(self, dim: int, layers: list[int], init: float = 0.0):
         super().__init__()
         self.proj = nn.ModuleDict({str(i): nn.Linear(dim, 1) for i in layers})  # w_l, b_l
@@ -105,6 +156,12 @@ class QueryGate(nn.Module):
             nn.init.zeros_(proj.weight)
             nn.init.constant_(proj.bias, float(init))
         self.override: float | None = None
+
+    @classmethod
+    def build(cls, init: float, layers: list[int], expert_dim: int | None) -> QueryGate:
+        if expert_dim is None:
+            raise ValueError("register_gate='query' needs the expert's width (expert_dim) for w_l.")
+        return cls(expert_dim, layers, init)
 
     def forward(self) -> Tensor:
         """sigmoid(b_l) averaged over layers: the gate of a token with w_l . x_i = 0 (for logs)."""
@@ -119,6 +176,15 @@ class QueryGate(nn.Module):
         if self.override is not None:
             bias = torch.as_tensor(float(self.override), dtype=bias.dtype, device=bias.device).logit().view(1)
         return F.logsigmoid(F.linear(hidden.to(proj.weight.dtype), proj.weight, bias).float())
+
+    def offset_parameters(self) -> list[nn.Parameter]:
+        """Every layer's b_l (w_l keeps the model's learning rate)."""
+        return [proj.bias for proj in self.proj.values()]
+
+
+#: The gate modes (`register_gate`), one class each; "scalar" is the paper's eq. 2-3.
+GATES: dict[str, type[Gate]] = {g.mode: g for g in (RegisterGate, LogitGate, QueryGate)}
+GATE_MODES = tuple(GATES)
 
 
 class RegisterInjection(nn.Module):
@@ -141,21 +207,25 @@ class RegisterInjection(nn.Module):
         expert_dim: int | None = None,
     ):
         super().__init__()
-        if gate not in GATE_MODES:
+        if gate not in GATES:
             raise ValueError(f"gate must be one of {GATE_MODES}; got {gate!r}.")
-        self.mode = gate
         self.layers = list(layers)
         self.num_kv_heads, self.head_dim = num_kv_heads, head_dim
         width = num_kv_heads * head_dim
         self.k_proj = nn.ModuleDict({str(i): nn.Linear(dim, width) for i in self.layers})
         self.v_proj = nn.ModuleDict({str(i): nn.Linear(dim, width) for i in self.layers})
-        self.gate = QueryGate(expert_dim, self.layers, gate_init) if gate == "query" else RegisterGate(gate_init)
+        self.gate = GATES[gate].build(gate_init, self.layers, expert_dim)
+
+    @property
+    def mode(self) -> str:
+        """The gate mode's name (`GATES`)."""
+        return self.gate.mode
 
     def forward(self, r_scene: Tensor) -> dict[int, tuple[Tensor, Tensor]]:
         """r_scene: B x K x D_vlm -> {layer: (sigmoid(g) K_reg, sigmoid(g) V_reg)}, each B x K x H_kv x d_head
         (K_reg, V_reg unscaled with gate "logit" or "query")."""
         shape = (*r_scene.shape[:2], self.num_kv_heads, self.head_dim)
-        gate = self.gate() if self.mode == "scalar" else None  # logit, query: the gate acts on the logits
+        gate = self.gate() if self.gate.in_values else None  # logit, query: the gate acts on the logits
         out = {}
         for i in self.layers:
             k, v = self.k_proj[str(i)](r_scene).view(shape), self.v_proj[str(i)](r_scene).view(shape)
@@ -165,7 +235,7 @@ class RegisterInjection(nn.Module):
     def log_gate(self, layer: int, hidden: Tensor) -> Tensor | None:
         """The logit-form gate of `layer` for expert queries with normed hidden states `hidden` (B x Q x D_exp):
         None ("scalar": the gate is in K_reg, V_reg), log sigmoid(g) 0-d ("logit"), B x Q x 1 ("query")."""
-        if self.mode == "scalar":
+        if self.gate.in_values:
             return None
         return self.gate.log(layer, hidden)
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from lerobot_policy_retovla.registers import GATE_MODES
+from lerobot_policy_retovla.registers import GATES
 
 DEFAULT_GATE = "scalar"  # the paper's eq. 2-3
 _NAME = re.compile(r"k(\d+)(?:_([a-z]+))?")
@@ -30,8 +30,8 @@ class Arm:
     def __post_init__(self) -> None:
         if self.k < 0:
             raise ValueError(f"a register count is 0 or more; got K={self.k}.")
-        if self.gate not in GATE_MODES:
-            raise ValueError(f"unknown gate mode {self.gate!r}; choose from {', '.join(GATE_MODES)}.")
+        if self.gate not in GATES:
+            raise ValueError(f"unknown gate mode {self.gate!r}; choose from {', '.join(GATES)}.")
         if self.k == 0 and self.gate != DEFAULT_GATE:
             raise ValueError(f"K=0 has no registers and so no gate; got gate {self.gate!r} for K=0.")
 
@@ -82,11 +82,11 @@ def parse_gates(text: str) -> tuple[str, ...]:
 def check_gates(modes: tuple[str, ...]) -> tuple[str, ...]:
     """The modes, checked: at least one, each known, none twice."""
     if not modes:
-        raise ValueError(f"gates must name at least one gate mode of {', '.join(GATE_MODES)}.")
-    unknown = [m for m in modes if m not in GATE_MODES]
+        raise ValueError(f"gates must name at least one gate mode of {', '.join(GATES)}.")
+    unknown = [m for m in modes if m not in GATES]
     if unknown:
         raise ValueError(
-            f"unknown gate mode {', '.join(map(repr, unknown))}; choose from {', '.join(GATE_MODES)} (docs/gates.md)."
+            f"unknown gate mode {', '.join(map(repr, unknown))}; choose from {', '.join(GATES)} (docs/gates.md)."
         )
     twice = sorted({m for m in modes if modes.count(m) > 1})
     if twice:

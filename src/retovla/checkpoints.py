@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_policy_retovla.registers import GATES
+
 from .arms import DEFAULT_GATE, run_arm
 
 
@@ -28,8 +30,11 @@ def saved_checkpoints(lerobot_dir: str | Path) -> dict[int, Path]:
     return found
 
 
-GATE_LOGIT = "model.register_injection.gate.logit"  # g ("scalar", "logit")
-QUERY_BIAS = re.compile(r"model\.register_injection\.gate\.proj\.\d+\.bias")  # every layer's b_l ("query")
+def gate_offset_names() -> re.Pattern:
+    """The gate's offset in a checkpoint's state dict, any mode (`GATES`): g ("scalar", "logit"), every layer's
+    b_l ("query")."""
+    modes = "|".join(sorted({gate.OFFSET_NAMES for gate in GATES.values()}))
+    return re.compile(rf"model\.register_injection\.gate\.(?:{modes})")
 
 
 def checkpoint_gates(record: dict) -> dict[int, float]:
@@ -38,10 +43,10 @@ def checkpoint_gates(record: dict) -> dict[int, float]:
     from safetensors import safe_open
 
     folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
-    gates = {}
+    gates, offsets = {}, gate_offset_names()
     for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
         with safe_open(str(weights), "pt") as f:
-            names = [n for n in f.keys() if n == GATE_LOGIT or QUERY_BIAS.fullmatch(n)]  # noqa: SIM118 (safe_open: keys() only)
+            names = [n for n in f.keys() if offsets.fullmatch(n)]  # noqa: SIM118 (safe_open: keys() only)
             logits = [f.get_tensor(n).float().reshape(-1)[0].item() for n in names]
         if logits:
             gates[int(weights.parents[1].name)] = float(np.mean([1 / (1 + np.exp(-g)) for g in logits]))

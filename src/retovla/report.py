@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_policy_retovla.registers import GATES
+
 from . import machine
 from .arms import DEFAULT_GATE, Arm, run_arm
 from .checkpoints import recorded_gates
@@ -548,7 +550,7 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
             if run["k"]:
                 shown = ", ".join(f"step {step}: {g:.5f}" for step, g in recorded_gates(run["train"]).items())
                 lines.append(f"- {run_arm(run).label}, seed {run['seed']}: {shown}")
-        if any(run_arm(run).gate == "query" for run in runs):
+        if any(GATES[run_arm(run).gate].per_token for run in runs if run["k"]):
             lines.append(
                 "- the query gate's value is the mean over layers of sigmoid(b_l): the gate of a token whose "
                 "w_l . x_i is 0 (each token's own gate is sigmoid(w_l . x_i + b_l); docs/gates.md)"

@@ -20,6 +20,8 @@ from collections import defaultdict
 
 import torch
 
+from lerobot_policy_retovla.registers import GATES
+
 STATS = ("mean", "min", "max")
 
 
@@ -63,7 +65,8 @@ class GateTracer:
         self.records, self.suite = records, suite
         self.mode = policy.config.register_gate
         self.layers = list(policy.model.register_injection.layers)
-        self.constant = policy.register_gate.item() if self.mode == "scalar" else None
+        # a gate inside K_reg, V_reg is not in the attention's logits: its one value is recorded as is
+        self.constant = policy.register_gate.item() if GATES[self.mode].in_values else None
         self.episodes: list[list[dict]] = []
         self._step = 0
 
@@ -103,7 +106,7 @@ class GateTracer:
         return {
             "mode": self.mode,
             "layers": self.layers,
-            "constant": self.mode != "query",  # scalar, logit: one sigmoid(g) per checkpoint
+            "constant": not GATES[self.mode].per_token,  # scalar, logit: one sigmoid(g) per checkpoint
             "distance_available": bool(chunks) and all(c["distance"] is not None for c in chunks),
             "episodes": traced,
             "vs_distance": gate_vs_distance(traced, self.layers),

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from lerobot_policy_retovla.registers import GATES
+
 from .run import SIGN_TOL  # |Delta M_img| (and a mass) below this counts as 0: float32 round-off
 
 
@@ -85,7 +87,7 @@ def closed_gate_sentence(result: dict) -> str:
     removed = result["action_delta"]["no_registers"]
     keeps, same = closed["M_reg"] > SIGN_TOL, _same_delta(closed["action_delta"], removed)
     mass = f"M_reg = {_f(closed['M_reg'])} of the attention (learned gate: {_f(result['masses']['M_reg'])})"
-    if mode == "scalar" and keeps:  # eq. 2-3: K_reg = V_reg = 0, so register logits 0, not -inf
+    if GATES[mode].in_values and keeps:  # eq. 2-3: K_reg = V_reg = 0, so register logits 0, not -inf
         how = (
             "With sigmoid(g) = 0, eq. 2-3 give K_reg = V_reg = 0: the register logits are 0, not -inf, so the "
             f"registers still take {mass} and the other weights are renormalised by that much, while adding "
