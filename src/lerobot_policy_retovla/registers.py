@@ -208,7 +208,7 @@ class RegisterInjection(nn.Module):
     ):
         super().__init__()
         if gate not in GATES:
-            raise ValueError(f"gate must be one of {GATE_MODES}; got {gate!r}.")
+            raise ValueError(f"gate must be one of {tuple(GATES)}; got {gate!r}.")
         self.layers = list(layers)
         self.num_kv_heads, self.head_dim = num_kv_heads, head_dim
         width = num_kv_heads * head_dim
