@@ -4,8 +4,9 @@
         --out docs/results/repro/main_default_rerun_$(date +%F).json
 
 Compared: summary.json's comparisons (every arm, task, count and interval, at the last checkpoint and at the
-best on validation) and every table row of report.md (the validation tables, the gate, the losses). The record
-names the machine, stack and commit the rerun was checked on; the reference names its own in its report.
+best on validation) and every table row of report.md (the validation tables, the gate, the losses; not the paired
+episodes on video, which reports before issue 37 lack). The record names the machine, stack and commit the rerun
+was checked on; the reference names its own in its report.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 from retovla import machine
+from retovla.page import PAIRS_TITLE
 
 COMPARED = ("comparisons", "comparisons_best_on_validation")
 
@@ -30,8 +32,14 @@ def _without_times(value):
 
 
 def table_rows(report: Path) -> list[str]:
-    """The markdown table rows of report.md (lines starting with '|'), separator rows left out."""
-    rows = [line.strip() for line in report.read_text().splitlines() if line.startswith("|")]
+    """The markdown table rows of report.md (lines starting with '|'), separator rows left out, and those of
+    its paired episodes on video (`retovla.page`: the re-runs' steps, reports before issue 37 have none)."""
+    rows, in_pairs = [], False
+    for line in report.read_text().splitlines():
+        if line.startswith("## "):
+            in_pairs = line == PAIRS_TITLE
+        if line.startswith("|") and not in_pairs:
+            rows.append(line.strip())
     return [row for row in rows if set(row) - set("|-: ")]
 
 
