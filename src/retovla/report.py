@@ -19,6 +19,7 @@ from .checkpoints import recorded_gates
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
+from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
 from .stats import SE_LABEL, percent, percent_points
 from .training import LOG_LINE
 
@@ -200,7 +201,7 @@ def plot_success(cmp: dict, tasks: list[str], arm: Arm, path: Path) -> None:
 
     labels = [*tasks, "overall"]
     x = np.arange(len(labels))
-    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.8))
+    fig, ax = plt.subplots(figsize=(max(6.5, 1.6 * len(labels) + 2), 3.8))  # wide enough for the title
     for offset, (rate, ci, name) in enumerate([("base_rate", "base_ci", "SmolVLA"), ("new_rate", "new_ci", arm.label)]):
         rates = np.array([cmp["rows"][t][rate] for t in labels])
         low = np.array([cmp["rows"][t][ci][0] for t in labels])
@@ -403,8 +404,9 @@ def _header_lines(s, suite, phase_s: dict[str, float], wall_s: float, runs: list
         f"Machine: {machine.describe()}; {platform.system()}, device {s.device}. Time of the phases when they "
         f"ran: data {phase_s['data'] / 60:.1f} min, training {phase_s['train'] / 60:.1f} min{_side_by_side(runs)}, "
         "evaluation "
-        f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min "
-        f"(total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
+        f"{phase_s['eval'] / 60:.1f} min, checkpoint choice on validation {phase_s['validation'] / 60:.1f} min"
+        + (f", the paired episodes on video {phase_s['videos'] / 60:.1f} min" if phase_s.get("videos") else "")
+        + f" (total {sum(phase_s.values()) / 60:.1f} min); this invocation took "
         f"{wall_s / 60:.1f} min (finished phases are reused).",
         "",
         "What trains: the whole model, VLM included, identically for both policies. SmolVLA freezes the VLM "
@@ -593,14 +595,23 @@ def _write_files(s, runs: list[dict], folder: Path, command: str, data: Path, su
         "[config.json](config.json), every lerobot-train command line in [commands.txt](commands.txt), "
         "per-episode results in the run folder's `eval/` (`../eval/` from this report; `retovla records` copies it).",
         "",
+        "This report as a page, with the paired episodes' videos side by side: [report.html](report.html) (open it "
+        "from this folder; it links only to files beside it).",
+        "",
     ]
 
 
-def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path) -> Path:
-    """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json."""
+def write_report(
+    s, suite, runs: list[dict], folder: Path, wall_s: float, command: str, data: Path, videos: dict | None = None
+) -> Path:
+    """report.md (tables, verdicts, plots, the paper's scale), commands.txt, config.json and summary.json, and
+    report.html (`retovla.page`: report.md with the paired episodes' videos, `pairs.record_pair_videos`'s
+    `videos`, side by side)."""
     folder.mkdir(parents=True, exist_ok=True)
+    videos = videos or {"pairs": [], "seconds": 0.0, "errors": []}
     base_k, others = 0, [arm for arm in s.arms() if arm.k]
-    lines = _header_lines(s, suite, _phase_seconds(runs, data), wall_s, runs) + _gate_lines(s)
+    phase_s = _phase_seconds(runs, data) | {"videos": videos["seconds"]}
+    lines = _header_lines(s, suite, phase_s, wall_s, runs) + _gate_lines(s)
     summary: dict = {"settings": asdict(s), "wall_s": wall_s, "comparisons": {}}
     comparisons = {}
     for arm in others:
@@ -609,11 +620,16 @@ def write_report(s, suite, runs: list[dict], folder: Path, wall_s: float, comman
         lines += section
     if len(others) > 1:
         lines += ablation_section(comparisons, suite.tasks(), folder)
+    head, lines = lines, []
     lines += _checkpoint_section(suite, runs, base_k, others, folder, summary)
     lines += _shift_sections(s, suite, runs, base_k, others, summary)
     lines += _training_section(s, runs, folder)
     lines += _paper_scale_lines(s, suite)
+    summary["video_pairs"] = videos
     lines += _write_files(s, runs, folder, command, data, summary)
+    intro, table = (pairs_intro(videos, s.video_pairs), pairs_markdown(videos)) if videos["pairs"] else ([], [])
     report = folder / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    report.write_text("\n".join(head + intro + table + lines) + "\n")
+    parts = [render_markdown("\n".join(head)), render_markdown("\n".join(intro)), pairs_html(videos)]
+    write_page(folder / "report.html", head[0].removeprefix("# "), [*parts, render_markdown("\n".join(lines))])
     return report
