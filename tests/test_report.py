@@ -50,7 +50,7 @@ def test_report_sections_from_synthetic_runs(synthetic_report):
     report, _ = synthetic_report
     text = report.read_text()
     for needed in (
-        "# SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
+        "# SmolVLA vs RetoVLA on the offline Meta-World spatial-mini suite",  # the title names the selection
         "training 6.0 min, evaluation 3.0 min, checkpoint choice on validation 0.0 min (total 9.0 min); this "
         "invocation took 2.0 min",
         "## Success rates: SmolVLA vs RetoVLA (K=2)",

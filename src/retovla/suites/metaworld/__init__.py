@@ -97,9 +97,14 @@ class MetaWorldSuite(Suite):
         self._envs.close()
 
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
+        from .env import SUITES
+
         start = "1,000,000 + i" if run.start is None else f"{run.start:,} + i"
+        named = (
+            f"the offline Meta-World {self.selection} suite" if self.selection in SUITES else "offline Meta-World tasks"
+        )
         return (
-            "SmolVLA vs RetoVLA on the offline Meta-World spatial suite",
+            f"SmolVLA vs RetoVLA on {named}",
             f"Suite `{self.selection}` ({', '.join(self._tasks)}); cameras {', '.join(self.options.cameras)} at "
             f"{data.image_size} px; {data.episodes_per_task} scripted demonstrations per task",
             f"{run.episodes} held-out episodes per task (seeds {start}, shared by both policies)",
