@@ -1,10 +1,11 @@
 """Frames of the sim tasks for docs/sim.md: each task's cameras along one scripted-expert episode.
 
-    .venv/bin/python benchmarks/sim_frames.py --out docs/img/sim
+    .venv/bin/python benchmarks/sim_frames.py --out docs/img/sim [--tasks mirror]
 
 Writes <task>.png (one row per camera of Table I, columns: the start, a third, two thirds and the end of
-the episode from held-out seed 1,000,000) and mirror_reflection.png (the wrist view at the start, and the
-mirror seen from in front of the table with MuJoCo's reflection on and off: what the mirror shows).
+the episode from held-out seed 1,000,000) and, with the mirror task, mirror_reflection.png (the wrist view at
+the start with MuJoCo's reflection on, what the policy sees, and off, and the scene from outside: where the
+eraser is).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from retovla.suites.sim.env import EVAL_SEED_BASE, SimEnv
-from retovla.suites.sim.tasks import TASKS
+from retovla.suites.sim.tasks import task_names
 
 
 def label(image: np.ndarray, text: str) -> Image.Image:
@@ -57,15 +58,17 @@ def mirror_sheet(size: int, seed: int) -> Image.Image:
     mujoco = mujoco_module()
     env = SimEnv("mirror", image_size=size)
     env.reset(seed=seed)
-    images = [label(env.render_camera("wrist"), "wrist t=0")]
+    renderer, flag = env._renderer, mujoco.mjtRndFlag.mjRND_REFLECTION
+    images = []
+    for on in (1, 0):
+        renderer.scene.flags[flag] = on
+        images.append(label(env.render_camera("wrist"), f"wrist t=0, reflection {'on' if on else 'off'}"))
+    renderer.scene.flags[flag] = 1
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-    camera.lookat[:], camera.distance, camera.azimuth, camera.elevation = (0.15, 0.0, 0.9), 0.9, 15.0, -20.0
-    renderer = env._renderer
-    for on in (1, 0):
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = on
-        renderer.update_scene(env.data, camera=camera, scene_option=env._scene_option)
-        images.append(label(renderer.render(), f"reflection {'on' if on else 'off'}"))
+    camera.lookat[:], camera.distance, camera.azimuth, camera.elevation = (-0.03, 0.0, 0.88), 1.05, 30.0, -30.0
+    renderer.update_scene(env.data, camera=camera, scene_option=env._scene_option)
+    images.append(label(renderer.render(), "outside t=0"))
     env.close()
     sheet = Image.new("RGB", (size * len(images), size))
     for i, image in enumerate(images):
@@ -78,14 +81,17 @@ def main() -> None:
     parser.add_argument("--out", default="docs/img/sim")
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--seed", type=int, default=EVAL_SEED_BASE)
+    parser.add_argument("--tasks", default="all", help="comma-separated tasks (default: all)")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for task in TASKS:
+    tasks = task_names(args.tasks)
+    for task in tasks:
         sheet, success = task_sheet(task, args.size, args.seed)
         sheet.save(out / f"{task}.png", optimize=True)
         print(task, "success" if success else "FAILED", flush=True)
-    mirror_sheet(2 * args.size, args.seed).save(out / "mirror_reflection.png", optimize=True)
+    if "mirror" in tasks:
+        mirror_sheet(2 * args.size, args.seed).save(out / "mirror_reflection.png", optimize=True)
 
 
 if __name__ == "__main__":

@@ -1,15 +1,34 @@
 """Clean Marker on Mirror: pick up the eraser and erase the marker drawing from the mirror (Table I: Wrist only).
 
+The paper gives the instruction, the one camera (a wrist camera: "to minimize the use of visual inputs, we
+restrict the agent to a single wrist-mounted camera and introduce a mirror as an auxiliary visual modality to
+compensate for the limited viewpoint", Table I's note) and nothing else; the layout, sizes and rules below are
+ours.
+
 The mirror (30 x 20 cm, MuJoCo's planar reflection: `reflectance` on the face toward the robot) stands
-upright across the far side of the table (its face at x = 0.145); the wrist camera, the only camera,
-sees the mirror ahead and in it the table, the eraser and the arm itself. Layout per seed: six marker
-dots (2 cm discs) along a random scribble on the mirror (y in [-0.1, 0.1], z 6 to 17 cm above the table),
-and the eraser (8 x 3 x 2.4 cm) at a uniform place in x in [-0.15, -0.01], y in [-0.15, 0.15] with a yaw
-in [-45, 45] degrees.
+upright across the far side of the table (its face at x = 0.145); the wrist camera, the only camera, looks
+down and forward at it. Layout per seed (ours): the eraser (8 x 3 x 2.4 cm) at a uniform place in x in
+[-0.30, -0.20], y in [-0.15, 0.15] with a yaw in [-45, 45] degrees, and six marker dots (2 cm discs) along a
+random scribble on the mirror (y in [-0.1, 0.1], z 6 to 17 cm above the table).
+
+Why the eraser is there (issue 35 item 6): at the start the wrist camera (at x = -0.167, 24 cm above the
+table, pitched 42 degrees down, 75 degree field of view) sees the table directly only ahead of
+x = -0.12 (the lower edge of its view), so an eraser whose centre is at x <= -0.20 (at most 4.3 cm from
+its centre to a corner) lies under and behind the view: the camera sees it **only in the mirror**, where
+the rays it sends to the upper half of the glass come back down to the table between the robot and the
+mirror. The marks are drawn on the glass and so would hide the eraser's reflection: no mark's centre lies
+within 4 cm of the point on the glass where the eraser's centre is seen at the start (`reflection_point`,
+from the camera's start position `START_CAMERA`). tests/test_sim.py checks it from the renderer on 50
+starts (training, validation and held-out seeds): with reflections off, the wrist image is the same pixel for
+pixel with the eraser shown or hidden; with reflections on, it differs, where `reflection_point` says (5 to 13
+pixels at 64 px over 600 starts, docs/sim.md). The marks
+themselves are on the mirror and seen directly; once the hand moves, the eraser can come into direct view.
 
 Erasing (simulator state, every 10 ms): while the eraser touches the mirror, every mark whose centre
 lies inside the eraser's box grown by the mark's radius and 2 mm is erased (it disappears from the
-images). Success: at least 80 % of the marks erased (5 of 6).
+images). Success: at least 80 % of the marks erased (5 of 6). The scripted expert (`plan`, ours, from
+privileged state): over the eraser, down, grasp 2 cm behind its centre, lift, then press its front face
+onto each mark left, lowest y first.
 """
 
 from __future__ import annotations
@@ -25,6 +44,14 @@ FACE_X = MIRROR_X - MIRROR_HALF[2]  # the reflective face, toward the robot
 MARKS, MARK_RADIUS, ERASE_MARGIN, NEEDED = 6, 0.01, 0.002, 0.8
 ERASER_HALF, GRASP_BACK = (0.04, 0.015, 0.012), 0.02  # grasped 2 cm behind its centre: the hand clears the mirror
 INK, ERASER = (0.1, 0.1, 0.35, 1), (0.3, 0.6, 0.9, 1)
+#: The eraser's start (its centre, x and y; yaw about the vertical): under and behind the wrist camera, where
+#: the camera's direct view does not reach (its lower edge meets the table at x = -0.12) but the mirror shows.
+ERASER_LOW, ERASER_HIGH, ERASER_YAW = (-0.30, -0.15), (-0.20, 0.15), np.pi / 4
+#: The wrist camera's position at the start (the arm at INIT_QPOS, settled; tests/test_sim.py checks it).
+START_CAMERA = (-0.1671, 0.0, 1.0416)
+#: No mark's centre lies nearer than this to where the eraser's centre is seen in the mirror at the start
+#: (the marks are on the glass: they would hide its reflection).
+MARK_CLEARANCE = 0.04
 #: The mirror's body frame: local z (the reflective face's normal) along world -x, local x up.
 MIRROR_QUAT = (0.7071068, 0.0, -0.7071068, 0.0)
 
@@ -62,8 +89,18 @@ def _eraser() -> str:
     )
 
 
-def scribble(rng: np.random.Generator) -> np.ndarray:
-    """Six (y, z) points, 3 cm apart, turning by up to 60 degrees at each: a stroke of marker."""
+def reflection_point(pos) -> np.ndarray:
+    """(y, z) on the mirror's face where the wrist camera, at its start pose, sees the point `pos` reflected:
+    the line from the camera to the point's mirror image (x -> 2 FACE_X - x) meets the face there."""
+    camera, image = np.asarray(START_CAMERA, dtype=float), np.array(pos, dtype=float)
+    image[0] = 2 * FACE_X - image[0]
+    t = (FACE_X - camera[0]) / (image[0] - camera[0])
+    return (camera + t * (image - camera))[1:]
+
+
+def scribble(rng: np.random.Generator, avoid=None, clearance: float = 0.0) -> np.ndarray:
+    """Six (y, z) points, 3 cm apart, turning by up to 60 degrees at each: a stroke of marker; with `avoid`
+    ((y, z)), no point nearer to it than `clearance`."""
     for _ in range(1000):
         point = np.array([rng.uniform(-0.06, 0.06), rng.uniform(TABLE_Z + 0.09, TABLE_Z + 0.14)])
         heading, points = rng.uniform(0, 2 * np.pi), [point]
@@ -71,7 +108,9 @@ def scribble(rng: np.random.Generator) -> np.ndarray:
             heading += rng.uniform(-np.pi / 3, np.pi / 3)
             points.append(points[-1] + 0.03 * np.array([np.cos(heading), np.sin(heading)]))
         p = np.array(points)
-        if np.all(np.abs(p[:, 0]) <= 0.1) and np.all((p[:, 1] >= TABLE_Z + 0.06) & (p[:, 1] <= TABLE_Z + 0.17)):
+        inside = np.all(np.abs(p[:, 0]) <= 0.1) and np.all((p[:, 1] >= TABLE_Z + 0.06) & (p[:, 1] <= TABLE_Z + 0.17))
+        clear = avoid is None or np.all(np.linalg.norm(p - np.asarray(avoid), axis=1) >= clearance)
+        if inside and clear:
             return p
     raise RuntimeError("no scribble fits the mirror")
 
@@ -90,14 +129,16 @@ class CleanMirror(Task):
         return document(_mirror(), _eraser(), assets=assets)
 
     def place(self, env, rng) -> None:
-        self.marks = scribble(rng)  # (y, z) on the mirror face
+        (xy,) = sample_apart(rng, 1, ERASER_LOW, ERASER_HIGH, 0.0)
+        eraser = (*xy, table_height(ERASER_HALF[2]))
+        set_free_pose(env, "eraser", eraser, float(rng.uniform(-ERASER_YAW, ERASER_YAW)))
+        self.eraser_in_mirror = reflection_point(eraser)  # where the wrist camera sees it at the start
+        self.marks = scribble(rng, self.eraser_in_mirror, MARK_CLEARANCE)  # (y, z) on the mirror face
         m = env.model
         for i, (y, z) in enumerate(self.marks):
             # mirror frame: local x = world z (about the centre), local y = world y
             m.geom(f"mark_{i}").pos[:2] = (z - MIRROR_Z, y)
         self.erased = np.zeros(MARKS, dtype=bool)
-        (xy,) = sample_apart(rng, 1, (-0.15, -0.15), (-0.01, 0.15), 0.0)
-        set_free_pose(env, "eraser", (*xy, table_height(ERASER_HALF[2])), float(rng.uniform(-np.pi / 4, np.pi / 4)))
         self._mirror_geom = m.geom("mirror").id
         self._eraser_geom = m.geom("eraser").id
 
