@@ -270,22 +270,10 @@ def test_mirror_eraser_is_seen_at_the_start_only_in_the_mirror():
     shows it (the marks keep clear of that place): the camera sees the eraser only in the mirror. The check can
     fail: an eraser in the camera's direct view changes the image with reflections off."""
     from retovla.suites.sim.env import VALIDATION_SEED_BASE
-    from retovla.suites.sim.scene import mujoco_module
     from retovla.suites.sim.task import table_height
-    from retovla.suites.sim.tasks.mirror import ERASER_HALF, FACE_X, MARK_CLEARANCE, START_CAMERA
+    from retovla.suites.sim.tasks.mirror import ERASER_HALF, FACE_X, MARK_CLEARANCE, START_CAMERA, eraser_view
 
-    mujoco = mujoco_module()
     env = SimEnv("mirror")
-    reflection = mujoco.mjtRndFlag.mjRND_REFLECTION
-
-    def wrist(reflections: bool, shown: bool) -> np.ndarray:
-        env._renderer.scene.flags[reflection] = int(reflections)
-        env.model.geom_rgba[env.model.geom("eraser").id, 3] = float(shown)  # alpha 0: not drawn
-        image = env.render_camera("wrist").astype(int)
-        env.model.geom_rgba[env.model.geom("eraser").id, 3] = 1.0
-        env._renderer.scene.flags[reflection] = 1
-        return image
-
     seeds = [*range(20), *(VALIDATION_SEED_BASE + i for i in range(15)), *(EVAL_SEED_BASE + i for i in range(15))]
     seen = {}
     try:
@@ -293,17 +281,17 @@ def test_mirror_eraser_is_seen_at_the_start_only_in_the_mirror():
             obs, _ = env.reset(seed=seed)
             task = env.spec_task
             assert np.allclose(env.data.cam("wrist").xpos, START_CAMERA, atol=1e-3), seed
-            assert np.array_equal(obs["pixels"]["wrist"], wrist(True, True)), seed  # what the policy gets
-            assert np.array_equal(wrist(False, True), wrist(False, False)), seed  # not in the direct view
-            changed = np.argwhere(np.abs(wrist(True, True) - wrist(True, False)).sum(-1) > 0)  # (row, column)
-            seen[seed] = len(changed)
+            direct, in_mirror = eraser_view(env)
+            assert not direct.any(), seed  # not in the direct view
+            seen[seed] = int(in_mirror.sum())
             where = wrist_pixel(env, (FACE_X, *task.eraser_in_mirror))
-            assert np.abs(changed[:, ::-1].mean(0) - where).max() < 3, (seed, where)  # in the mirror, there
+            assert np.abs(np.argwhere(in_mirror)[:, ::-1].mean(0) - where).max() < 3, (seed, where)  # seen there
             assert np.linalg.norm(task.marks - task.eraser_in_mirror, axis=1).min() >= MARK_CLEARANCE
+            assert np.array_equal(obs["pixels"]["wrist"], env.render_camera("wrist")), seed  # settings restored
         assert min(seen.values()) >= 3, seen  # in the mirror (5 to 13 pixels over 600 starts when written)
         set_free_pose(env, "eraser", (0.0, 0.0, table_height(ERASER_HALF[2])))  # ahead of the hand
         env.forward()
-        assert not np.array_equal(wrist(False, True), wrist(False, False))
+        assert eraser_view(env)[0].any()
     finally:
         env.close()
 

@@ -98,6 +98,29 @@ def reflection_point(pos) -> np.ndarray:
     return (camera + t * (image - camera))[1:]
 
 
+def eraser_view(env, camera: str = "wrist") -> tuple[np.ndarray, np.ndarray]:
+    """Where the eraser shows in `camera`'s image now, from the renderer: (direct, in_mirror), boolean masks of
+    the pixels that change when the eraser is drawn rather than hidden (alpha 0), with MuJoCo's reflections off
+    (the direct view) and on (what the policy gets). The env's settings are restored afterwards."""
+    from ..scene import mujoco_module
+
+    flags, flag = env._renderer.scene.flags, mujoco_module().mjtRndFlag.mjRND_REFLECTION
+    rgba = env.model.geom_rgba[env.model.geom("eraser").id]  # a view: setting it hides the eraser
+    alpha, on = float(rgba[3]), flags[flag]
+    masks = []
+    try:
+        for reflections in (0, 1):
+            flags[flag] = reflections
+            images = []
+            for drawn in (alpha, 0.0):
+                rgba[3] = drawn
+                images.append(env.render_camera(camera).astype(int))
+            masks.append(np.abs(images[0] - images[1]).sum(-1) > 0)
+    finally:
+        rgba[3], flags[flag] = alpha, on
+    return masks[0], masks[1]
+
+
 def scribble(rng: np.random.Generator, avoid=None, clearance: float = 0.0) -> np.ndarray:
     """Six (y, z) points, 3 cm apart, turning by up to 60 degrees at each: a stroke of marker; with `avoid`
     ((y, z)), no point nearer to it than `clearance`."""
