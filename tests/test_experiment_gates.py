@@ -240,7 +240,8 @@ def test_main_job_with_the_query_gate_end_to_end(tmp_path):
     settings = preset("minimal", gates=("query",), eval_episodes=1, val_episodes=0)
     report = run_experiment(settings, tmp_path, command="retovla run --preset minimal --gates query")
     assert sorted(p.name for p in (tmp_path / "train" / "seed0").iterdir()) == ["k0", "k2_query"]
-    assert sorted(p.name for p in (tmp_path / "eval" / "seed0").iterdir()) == ["k0.json", "k2_query.json"]
+    evals = sorted(p.name for p in (tmp_path / "eval" / "seed0").iterdir())  # with the report page's video pairs
+    assert evals == ["k0.json", "k0_videos.json", "k2_query.json", "k2_query_videos.json"]
     run = tmp_path / "train" / "seed0" / "k2_query"
     saved = json.loads((run / "lerobot" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert saved["register_gate"] == "query" and saved["num_register_tokens"] == 2
