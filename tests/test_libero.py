@@ -27,6 +27,8 @@ SMALL = 48  # px: enough for the simulator tests, quick to render
 
 
 def test_setup_is_complete_and_problems_are_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # a user of this install with no files of their own yet
+    monkeypatch.delenv("LIBERO_CONFIG_PATH", raising=False)
     assert libero_setup.problems() == []
     link = libero_setup.libero_benchmark_dir() / "assets"
     assert link.is_symlink() and not link.readlink().is_absolute()  # relative: survives moving the venv
@@ -39,13 +41,15 @@ def test_setup_is_complete_and_problems_are_named(tmp_path, monkeypatch):
         libero_setup.link_assets()
     monkeypatch.undo()
     # an empty cache folder left by a failed download is named, with its fix
-    monkeypatch.setenv("HOME", str(tmp_path))
-    (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # undo() restored the real one
+    (tmp_path / "home" / ".cache" / "libero" / "assets").mkdir(parents=True)
     assert any("is empty" in p and "rmdir" in p for p in libero_setup.problems())
 
 
 def test_check_command_exit_codes(tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "retovla.cli", "libero", "check"], capture_output=True, text=True)
+    fresh_user = {k: v for k, v in os.environ.items() if k != "LIBERO_CONFIG_PATH"} | {"HOME": str(tmp_path / "u")}
+    check = [sys.executable, "-m", "retovla.cli", "libero", "check"]
+    ok = subprocess.run(check, capture_output=True, text=True, env=fresh_user)
     assert ok.returncode == 0 and "LIBERO offline: ok" in ok.stdout, ok.stderr[-2000:]
     env = {"HOME": str(tmp_path), "PATH": "/usr/bin:/bin", "HF_HUB_OFFLINE": "1"}
     (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
@@ -66,6 +70,25 @@ def test_config_points_at_this_install(tmp_path, monkeypatch):
     config = yaml.safe_load(path.read_text())
     assert config["bddl_files"] == str(libero_setup.libero_benchmark_dir() / "bddl_files")
     assert set(config) == set(libero_setup.CONFIG_KEYS)
+
+
+def test_check_fix_rewrites_a_config_of_a_removed_install(tmp_path):
+    """A ~/.libero/config.yaml left by a deleted venv breaks plain lerobot-eval: check names it, --fix mends it."""
+    import yaml
+
+    user = tmp_path / ".libero"
+    user.mkdir()
+    gone = {k: f"/gone/venv/libero/{k}" for k in libero_setup.CONFIG_KEYS}
+    (user / "config.yaml").write_text(yaml.safe_dump(gone))
+    env = {k: v for k, v in os.environ.items() if k != "LIBERO_CONFIG_PATH"} | {"HOME": str(tmp_path)}
+    check = [sys.executable, "-m", "retovla.cli", "libero", "check"]
+    bad = subprocess.run(check, capture_output=True, text=True, env=env)
+    assert bad.returncode == 1 and "do not exist" in bad.stderr and str(user / "config.yaml") in bad.stderr
+    fixed = subprocess.run([*check, "--fix"], capture_output=True, text=True, env=env)
+    assert fixed.returncode == 0, fixed.stderr[-2000:]
+    config = yaml.safe_load((user / "config.yaml").read_text())
+    assert config["init_states"] == str(libero_setup.libero_benchmark_dir() / "init_files")
+    assert yaml.safe_load((user / "config.yaml.bak").read_text()) == gone
 
 
 @pytest.mark.parametrize("suite", SUITES)
@@ -204,9 +227,10 @@ def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny
     assert "| **MSR** |" in tables_markdown([results], [results])
     bad = subprocess.run([*cmd[:7], "--episodes", "51"], capture_output=True, text=True)
     assert bad.returncode == 1 and "50 init states per task" in bad.stderr
-    # plain lerobot-eval finds the plugin and runs LIBERO offline on the bundled assets (no LIBERO_CONFIG_PATH)
+    # plain lerobot-eval finds the plugin and runs LIBERO offline on the bundled assets, for a user with no
+    # config.yaml of hf-libero's yet (a fresh config folder: the machine's own ~/.libero is not the test's)
     lerobot_eval = Path(sys.executable).with_name("lerobot-eval")
-    env = {k: v for k, v in os.environ.items() if k != "LIBERO_CONFIG_PATH"}
+    env = os.environ | {"LIBERO_CONFIG_PATH": str(tmp_path / "fresh_user_libero")}
     run = [str(lerobot_eval), f"--policy.path={ckpt}", "--env.type=libero", "--env.task=libero_spatial"]
     run += ["--env.task_ids=[0]", "--env.episode_length=4", f"--env.observation_height={SMALL}"]
     run += [f"--env.observation_width={SMALL}", "--eval.n_episodes=1", "--eval.batch_size=1"]

@@ -11,6 +11,8 @@ def _check(args: argparse.Namespace) -> None:
     if args.fix:
         print(f"assets: {libero_setup.link_assets()} -> {libero_setup.bundled_assets_dir()}")
         libero_setup.install_robosuite_macros()
+        if refreshed := libero_setup.refresh_user_config():
+            print(f"config: {refreshed} rewritten for this install (it pointed at missing folders)")
     found = libero_setup.problems()
     if found:
         raise RuntimeError("LIBERO can not run offline here:\n  - " + "\n  - ".join(found))
@@ -46,7 +48,8 @@ def add_libero_parser(sub) -> None:
     p.add_argument(
         "--fix",
         action="store_true",
-        help="first link hf-libero's assets folder to the bundled assets (and run robosuite's setup_macros step)",
+        help="first link hf-libero's assets folder to the bundled assets, run robosuite's setup_macros step and "
+        "rewrite a config.yaml of hf-libero's that points at missing folders (kept as config.yaml.bak)",
     )
     p.add_argument("--build", action="store_true", help="also build and reset task 0 of every suite")
     p.set_defaults(func=_check)
