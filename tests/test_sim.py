@@ -254,6 +254,48 @@ def test_mirror_marks_are_erased_on_contact_and_marks_left_fail(envs):
     assert not task.erased.any()
 
 
+def wrist_pixel(env, point) -> np.ndarray:
+    """(column, row) where the wrist camera images the world point `point` (MuJoCo's pinhole: the camera looks
+    along its frame's -z, image x right and y up; row 0 at the top)."""
+    cam = env.data.cam("wrist")
+    x, y, z = cam.xmat.reshape(3, 3).T @ (np.asarray(point) - cam.xpos)
+    focal = env.image_size / 2 / np.tan(np.deg2rad(env.model.cam("wrist").fovy[0]) / 2)
+    return env.image_size / 2 + focal * np.array([x, -y]) / -z
+
+
+def test_mirror_eraser_is_seen_at_the_start_only_in_the_mirror():
+    """Issue 35 item 6, from the renderer, on 50 starts (20 training seeds, 15 validation, 15 held-out): at the
+    start the wrist image (64 px, the suite's size) is the same pixel for pixel with the eraser shown or hidden
+    when MuJoCo's reflections are off, and differs when they are on, where `reflection_point` says the mirror
+    shows it (the marks keep clear of that place): the camera sees the eraser only in the mirror. The check can
+    fail: an eraser in the camera's direct view changes the image with reflections off."""
+    from retovla.suites.sim.env import VALIDATION_SEED_BASE
+    from retovla.suites.sim.task import table_height
+    from retovla.suites.sim.tasks.mirror import ERASER_HALF, FACE_X, MARK_CLEARANCE, START_CAMERA, eraser_view
+
+    env = SimEnv("mirror")
+    seeds = [*range(20), *(VALIDATION_SEED_BASE + i for i in range(15)), *(EVAL_SEED_BASE + i for i in range(15))]
+    seen = {}
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            task = env.spec_task
+            assert np.allclose(env.data.cam("wrist").xpos, START_CAMERA, atol=1e-3), seed
+            direct, in_mirror = eraser_view(env)
+            assert not direct.any(), seed  # not in the direct view
+            seen[seed] = int(in_mirror.sum())
+            where = wrist_pixel(env, (FACE_X, *task.eraser_in_mirror))
+            assert np.abs(np.argwhere(in_mirror)[:, ::-1].mean(0) - where).max() < 3, (seed, where)  # seen there
+            assert np.linalg.norm(task.marks - task.eraser_in_mirror, axis=1).min() >= MARK_CLEARANCE
+            assert np.array_equal(obs["pixels"]["wrist"], env.render_camera("wrist")), seed  # settings restored
+        assert min(seen.values()) >= 3, seen  # in the mirror (5 to 13 pixels over 600 starts when written)
+        set_free_pose(env, "eraser", (0.0, 0.0, table_height(ERASER_HALF[2])))  # ahead of the hand
+        env.forward()
+        assert eraser_view(env)[0].any()
+    finally:
+        env.close()
+
+
 # -- the experts, the data and a policy through the suite ------------------------------------------------
 
 
