@@ -139,13 +139,15 @@ def probe(args: argparse.Namespace) -> list[dict]:
 
 
 def map_rows(summary: dict) -> list[dict]:
-    """One row per task of a finished probe: its last checkpoint at the first horizon, and its earlier one."""
+    """One row per task of a finished probe: its last checkpoint at the first horizon, the same checkpoint at the
+    other horizons evaluated, and its earlier checkpoint."""
     from retovla.stats import wilson_interval
 
     rows = summary["rows"]
     last = max(r["step"] for r in rows)
     first = next(r for r in rows if r["step"] == last)
     earlier = [r for r in rows if r["step"] != last and r["n_action_steps"] == first["n_action_steps"]]
+    horizons = [r for r in rows if r["step"] == last and r is not first]
     out = []
     for task, cell in first["per_task"].items():
         k, n = (int(x) for x in cell.split("/"))
@@ -160,6 +162,7 @@ def map_rows(summary: dict) -> list[dict]:
                 "episodes": n,
                 "wilson95": list(wilson_interval(k, n)),
                 "earlier": {str(r["step"]): r["per_task"][task] for r in earlier},
+                "other_horizons": {str(r["n_action_steps"]): r["per_task"][task] for r in horizons},
                 "minutes": {key: round(v / 60, 1) for key, v in summary["seconds"].items()},
                 "machine": summary["machine"],
             }
@@ -176,15 +179,16 @@ def table(folders: list[str], record: str | None = None) -> str:
     rows = [row for s in summaries for row in map_rows(s)]
     if record:
         Path(record).write_text("".join(json.dumps(r) + "\n" for r in rows))
-    lines = ["| probe | task | demos | steps | px | SmolVLA success [95% CI] | earlier checkpoint |"]
-    lines.append("|---|---|---|---|---|---|---|")
+    lines = ["| probe | task | demos | steps | px | horizon | SmolVLA success [95% CI] | other horizons | earlier |"]
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         low, high = r["wilson95"]
         earlier = ", ".join(f"{cell} at {step}" for step, cell in r["earlier"].items()) or "-"
+        others = ", ".join(f"{cell} at {h}" for h, cell in r.get("other_horizons", {}).items()) or "-"
         lines.append(
             f"| {r['probe']} | {r['task']} | {r['demos_per_task']} | {r['steps']} | {r['image_size']} | "
-            f"{r['successes']}/{r['episodes']} ({r['successes'] / r['episodes']:.0%}) [{low:.0%}, {high:.0%}] | "
-            f"{earlier} |"
+            f"{r['n_action_steps']} | {r['successes']}/{r['episodes']} ({r['successes'] / r['episodes']:.0%}) "
+            f"[{low:.0%}, {high:.0%}] | {others} | {earlier} |"
         )
     for s in summaries:
         minutes = ", ".join(f"{key} {v / 60:.1f}" for key, v in s["seconds"].items())

@@ -32,10 +32,11 @@ def test_probe_on_validation_starts_with_an_earlier_checkpoint_makes_the_map(tmp
     probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe)
     argv = ["--suite", "metaworld:button-press-topdown-v3", "--preset", "minimal", "--eval-episodes", "2"]
-    argv += ["--split", "validation", "--earlier-episodes", "1", "--eval-workers", "1"]
+    argv += ["--split", "validation", "--earlier-episodes", "1", "--eval-workers", "1", "--horizons", "4,2"]
     rows = probe.probe(probe.parse_args([*argv, "--out", str(tmp_path / "p")]))
-    assert [(r["step"], r["split"]) for r in rows] == [(4, "validation"), (2, "validation")]
-    assert [r["per_task"]["button-press-topdown-v3"][-2:] for r in rows] == ["/2", "/1"]
+    assert [(r["step"], r["n_action_steps"]) for r in rows] == [(4, 4), (4, 2), (2, 4), (2, 2)]
+    assert {r["split"] for r in rows} == {"validation"}
+    assert [r["per_task"]["button-press-topdown-v3"][-2:] for r in rows] == ["/2", "/2", "/1", "/1"]
     for step, episodes in ((4, 2), (2, 1)):  # the main job's validation names, its starts
         results = json.loads((tmp_path / "p" / "eval" / f"k0_validation_step{step}.json").read_text())
         assert results["spec"]["split"] == "validation" and results["spec"]["episodes"] == episodes
@@ -44,7 +45,9 @@ def test_probe_on_validation_starts_with_an_earlier_checkpoint_makes_the_map(tmp
     text = probe.table([str(tmp_path / "p")], str(record))
     (row,) = [json.loads(line) for line in record.read_text().splitlines()]
     assert row["task"] == "button-press-topdown-v3" and row["episodes"] == 2 and row["steps"] == 4
-    assert row["earlier"] == {"2": rows[1]["per_task"]["button-press-topdown-v3"]}
+    assert row["earlier"] == {"2": rows[2]["per_task"]["button-press-topdown-v3"]}
+    assert row["other_horizons"] == {"2": rows[1]["per_task"]["button-press-topdown-v3"]}
     low, high = row["wilson95"]
     assert 0 <= low <= row["successes"] / 2 <= high <= 1
-    assert f"| p | button-press-topdown-v3 | 1 | 4 | 64 | {row['successes']}/2 " in text
+    assert f"| p | button-press-topdown-v3 | 1 | 4 | 64 | 4 | {row['successes']}/2 " in text
+    assert f"| {rows[1]['per_task']['button-press-topdown-v3']} at 2 | " in text
