@@ -280,7 +280,8 @@ def _comparison_section(result: dict) -> list[str]:
         baseline_sentence(result["baseline"]),
         "",
         "- " + _delta_line("The paper's ΔM_img = M_img(baseline) - M_img(RetoVLA)", c),
-        "- " + _delta_line("Renormalised ΔM_img = M_img(baseline) - [M_img / (1 - M_reg)](RetoVLA)", c["renorm"]),
+        "- "
+        + _delta_line("Renormalised ΔM_img = M_img(baseline) - M_img(RetoVLA) / (1 - M_reg(RetoVLA))", c["renorm"]),
         "- RetoVLA's M_img if the registers only joined the softmax and the other logits were the baseline's: "
         + (expected or "no layer with registers")
         + ".",
