@@ -10,8 +10,8 @@ from .processor_retovla import make_retovla_pre_post_processors
 
 
 def __getattr__(name: str):
-    if name == "RetoVLAPolicy":  # lazy: importing the model pulls in transformers' SmolVLM
-        from .modeling_retovla import RetoVLAPolicy
+    if name == "RetoVLAPolicy":
+        from .modeling_retovla import RetoVLAPolicy  # heavy (transformers' SmolVLM): LeRobot imports us at start-up
 
         return RetoVLAPolicy
     raise AttributeError(name)

@@ -15,18 +15,23 @@ module is added and every override defers to LeRobot's code, so the model is LeR
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
+import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Unpack
 
+import safetensors.torch
 import torch
 from lerobot.configs import PreTrainedConfig
-from lerobot.policies.pretrained import PreTrainedPolicy, RTCActionSelectKwargs
+from lerobot.policies.pretrained import PreTrainedPolicy, RTCActionSelectKwargs, _missing_keys
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching
 from lerobot.policies.smolvla.smolvlm_with_expert import SmolVLMWithExpertModel
+from lerobot.utils.device_utils import resolve_safetensors_device
 from lerobot.utils.import_utils import require_package
 from torch import Tensor
 
@@ -346,10 +351,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
         os.replace, weights first and config.json last. A kill mid-save leaves either the previous
         files or a folder without config.json, which refuses to load; never a truncated file.
         Under FSDP2 LeRobot's save gathers on every rank and writes on the main one only; so here."""
-        import os
-        import shutil
-
-        from lerobot.distributed import is_main_process
+        from lerobot.distributed import is_main_process  # torch.distributed's checkpointing: loaded when saving
 
         save_directory = Path(save_directory)
         partial = save_directory / ".partial"
@@ -360,9 +362,7 @@ class RetoVLAPolicy(SmolVLAPolicy):
         super()._save_pretrained(partial)  # a collective when sharded: every rank calls it
         if not main:
             return
-        from safetensors.torch import save_file
-
-        save_file({"state": self.training_rng_state}, str(partial / TRAINING_RNG_FILE))
+        safetensors.torch.save_file({"state": self.training_rng_state}, str(partial / TRAINING_RNG_FILE))
         names = sorted((f.name for f in partial.iterdir()), key=lambda name: name == "config.json")
         for name in names:
             with open(partial / name, "rb") as f:
@@ -393,26 +393,21 @@ class RetoVLAPolicy(SmolVLAPolicy):
         policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         rng_file = Path(str(pretrained_name_or_path)) / TRAINING_RNG_FILE
         if rng_file.is_file():  # where training left its noise stream (see __init__)
-            from safetensors.torch import load_file
-
-            policy.training_rng_state = _rank_stream(load_file(str(rng_file))["state"])
+            policy.training_rng_state = _rank_stream(safetensors.torch.load_file(str(rng_file))["state"])
         return policy
 
     @classmethod
     def _load_checkpoint(cls, model, checkpoint, map_location: str, strict: bool):
         """LeRobot's checkpoint hook (one `model.safetensors` or its shards), strict but for the register
         parameters, which may be new (a SmolVLA checkpoint): they are listed in a warning."""
-        from lerobot.policies.pretrained import _missing_keys
-        from lerobot.utils.device_utils import resolve_safetensors_device
-        from safetensors.torch import load_file
-
         model_file = ", ".join(str(f) for f in checkpoint.files)
         expected = set(model.state_dict())
         missing, unexpected = set(expected), set()
         try:
             for file in checkpoint.files:  # load_state_dict runs LeRobot's key renames (old SigLIP names)
                 result = model.load_state_dict(
-                    load_file(str(file), device=resolve_safetensors_device(map_location)), strict=False
+                    safetensors.torch.load_file(str(file), device=resolve_safetensors_device(map_location)),
+                    strict=False,
                 )
                 missing.intersection_update(result.missing_keys)
                 unexpected.update(result.unexpected_keys)
@@ -461,7 +456,5 @@ def to_retovla_config(config: SmolVLAConfig, **register_fields) -> RetoVLAConfig
             f"Cannot load a {type(config).__name__} (type {config.type!r}) checkpoint as RetoVLA; "
             "only SmolVLA and RetoVLA checkpoints carry the weights RetoVLA is built from."
         )
-    import dataclasses
-
     fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init}
     return RetoVLAConfig(**fields, **register_fields)

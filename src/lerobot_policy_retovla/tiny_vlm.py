@@ -106,6 +106,7 @@ PRESETS: dict[str, TinyVLMSpec] = {
 
 def train_tokenizer(vocab_size: int):
     """Byte-level BPE trained on the frozen corpus; returns a `PreTrainedTokenizerFast`."""
+    # transformers (and tokenizers' trainers): loaded when a tiny VLM is built, not with the plugin
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
@@ -134,6 +135,7 @@ def train_tokenizer(vocab_size: int):
 
 def build_config(spec: TinyVLMSpec, vocab_size: int, image_token_id: int, pad_token_id: int):
     """A `SmolVLMConfig` of the given shape (SigLIP vision, Llama text)."""
+    # transformers: loaded when a tiny VLM is built, not with the plugin
     from transformers import LlamaConfig, SmolVLMConfig
     from transformers.models.smolvlm.configuration_smolvlm import SmolVLMVisionConfig
 
@@ -172,6 +174,7 @@ def build_tiny_vlm(out_dir: str | Path, spec: TinyVLMSpec | str = "tiny", weight
     when `weights` is False, enough for `load_vlm_weights=False`), the processor and tokenizer files,
     and `retovla_tiny_vlm.json` recording the spec.
     """
+    # transformers: loaded when a tiny VLM is built, not with the plugin
     from transformers import SmolVLMForConditionalGeneration, SmolVLMProcessor
     from transformers.models.smolvlm.image_processing_smolvlm import SmolVLMImageProcessor
     from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor

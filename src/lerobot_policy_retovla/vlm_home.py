@@ -14,7 +14,10 @@ behaves identically. Any other missing path is left to `transformers`, which rep
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
+
+from .tiny_vlm import PRESETS, build_tiny_vlm
 
 TINY_DIR = "tiny-vlm"
 
@@ -31,15 +34,11 @@ def tiny_vlm_path(preset: str = "tiny") -> Path:
 
 def ensure_tiny_vlm(preset: str = "tiny", rebuild: bool = False) -> Path:
     """Build the tiny VLM `preset` at its stable place unless it is there already; return its path."""
-    from .tiny_vlm import build_tiny_vlm
-
     path = tiny_vlm_path(preset)
     if rebuild or not (path / "config.json").is_file() or not (path / "tokenizer.json").is_file():
         tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
         build_tiny_vlm(tmp, preset)
         if path.exists():
-            import shutil
-
             shutil.rmtree(path)
         tmp.rename(path)  # a half-written build never sits at the stable place
     return path
@@ -47,8 +46,6 @@ def ensure_tiny_vlm(preset: str = "tiny", rebuild: bool = False) -> Path:
 
 def resolve_vlm_name(name: str) -> str:
     """Map a recorded VLM name to one that loads here (see the module docstring)."""
-    from .tiny_vlm import PRESETS
-
     path = Path(name)
     if path.exists() or path.parent.name != TINY_DIR or path.name not in PRESETS:
         return name

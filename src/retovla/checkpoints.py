@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+from safetensors import safe_open
 
 from lerobot_policy_retovla.registers import GATES
 
@@ -40,8 +41,6 @@ def gate_offset_names() -> re.Pattern:
 def checkpoint_gates(record: dict) -> dict[int, float]:
     """Exact sigmoid(g) at every saved checkpoint (the training log rounds it to 3 decimals); for the query
     gate the mean over layers of sigmoid(b_l), the value the log shows (a token with w_l . x_i = 0)."""
-    from safetensors import safe_open
-
     folder = Path(record["checkpoint"]).parents[1]  # .../checkpoints
     gates, offsets = {}, gate_offset_names()
     for weights in sorted(folder.glob("[0-9]*/pretrained_model/model.safetensors")):
@@ -125,7 +124,7 @@ def plot_validation(runs: list[dict], path: Path) -> bool:
     curves = [(run_arm(r), r["seed"], r["validation"]) for r in runs if r.get("validation")]
     if not curves:
         return False
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

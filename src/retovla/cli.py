@@ -1,25 +1,37 @@
-"""`retovla`: the project's commands. Each is a thin call into a module; run `retovla COMMAND --help`."""
+"""`retovla`: the project's commands. Each is a thin call into a module; run `retovla COMMAND --help`.
+
+A command imports its module in its handler when that module loads torch, LeRobot, scipy or matplotlib, so that
+building the parser (every command, `--help`) loads none of them; the light ones are imported here.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import shlex
 import sys
 from pathlib import Path
 
+from . import records
+from .data_check import check_dataset
+from .export.cli import add_export_parser
+from .page import render_markdown, write_page
+from .recipe import STARTS, GpuRecipe, gpu_target
+from .serving.cli import add_serving_parsers
+from .suites import DataBudget, EvalRun, get_suite
+from .suites.libero.cli import add_libero_parser
+
 
 def _tiny_vlm(args: argparse.Namespace) -> None:
-    from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
+    from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm  # heavy: the plugin loads LeRobot, torch
 
     print(ensure_tiny_vlm(args.preset, rebuild=args.rebuild))
 
 
 def _suite(args: argparse.Namespace):
     """The suite `--suite` names, with `--tasks` and `--option KEY=VALUE` (the suite's own settings)."""
-    from .suites import get_suite
-
     return get_suite(args.suite, parse_options(args.option), args.tasks)
 
 
@@ -46,8 +58,6 @@ def _option_value(text: str):
 
 
 def _generate(args: argparse.Namespace) -> None:
-    from .suites import DataBudget
-
     suite = _suite(args)
     report = suite.build_data(Path(args.out), DataBudget(args.episodes, args.image_size, args.action_noise))
     for task, r in report.get("tasks", {}).items():
@@ -56,8 +66,8 @@ def _generate(args: argparse.Namespace) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
+    # scipy (the statistics), LeRobot when the checkpoint loads
     from .evaluation import PolicySource, evaluate_checkpoint, parse_shard, results_table, save_results, summarize_tasks
-    from .suites import EvalRun
 
     suite = _suite(args)
     source = PolicySource(args.checkpoint, args.n_action_steps, args.device, args.register_noise, args.float32)
@@ -74,7 +84,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def _merge(args: argparse.Namespace) -> None:
-    from .evaluation import load_results, merge_shards, results_table, save_results, summarize_tasks
+    from .evaluation import load_results, merge_shards, results_table, save_results, summarize_tasks  # scipy (stats)
 
     merged = merge_shards([load_results(p) for p in args.shards])
     save_results(merged, args.out)
@@ -83,6 +93,7 @@ def _merge(args: argparse.Namespace) -> None:
 
 
 def _tables(args: argparse.Namespace) -> None:
+    # scipy, matplotlib, LeRobot and torch (through the report's modules)
     from .evaluation import load_results
     from .report import comparison_tables
 
@@ -92,23 +103,19 @@ def _tables(args: argparse.Namespace) -> None:
     baseline, candidate = [load_results(p) for p in args.baseline], [load_results(p) for p in args.candidate]
     text = comparison_tables(baseline, candidate, args.candidate_name, plots)
     if args.out:
-        from .page import render_markdown, write_page
-
         Path(args.out).write_text(text)
         write_page(Path(args.out).with_suffix(".html"), "SmolVLA vs " + args.candidate_name, [render_markdown(text)])
     print(text)
 
 
 def _best_checkpoint(args: argparse.Namespace) -> None:
-    from .checkpoints import best_checkpoint
+    from .checkpoints import best_checkpoint  # heavy: the plugin's gate classes (LeRobot, torch)
     from .evaluation import load_results
 
     print(best_checkpoint([load_results(p) for p in args.validation]))
 
 
 def _recipe(args: argparse.Namespace) -> None:
-    from .recipe import GpuRecipe, gpu_target
-
     target = gpu_target(args.suite)
     recipe = GpuRecipe(
         target,
@@ -123,7 +130,7 @@ def _recipe(args: argparse.Namespace) -> None:
 
 
 def _run(args: argparse.Namespace) -> None:
-    from .experiment import PRESETS, preset, run_experiment
+    from .experiment import PRESETS, preset, run_experiment  # heavy: the whole job (LeRobot, torch, scipy)
 
     overrides = {
         name: value
@@ -152,7 +159,7 @@ def _run(args: argparse.Namespace) -> None:
             raise ValueError(f"--registers must list K=0 (the baseline) and at least one K > 0; got {args.registers}.")
         overrides["registers"] = ks
     if args.gates is not None:
-        from .arms import parse_gates
+        from .arms import parse_gates  # heavy: the plugin's gate classes (LeRobot, torch)
 
         overrides["gates"] = parse_gates(args.gates)
     if args.shifts is not None:
@@ -185,9 +192,7 @@ def _demo(args: argparse.Namespace) -> None:
 
 
 def _analyze(args: argparse.Namespace) -> None:
-    import json
-
-    from .analysis.run import analyze_checkpoint
+    from .analysis.run import analyze_checkpoint  # heavy: LeRobot, torch, scipy, matplotlib
 
     result, _ = analyze_checkpoint(
         args.checkpoint,
@@ -212,8 +217,6 @@ def _analyze(args: argparse.Namespace) -> None:
 
 
 def _check_data(args: argparse.Namespace) -> None:
-    from .data_check import check_dataset
-
     problems = check_dataset(args.dataset)
     for problem in problems:
         print(f"problem: {problem}")
@@ -486,8 +489,6 @@ def _add_best_checkpoint(sub) -> None:
 
 
 def _add_recipe(sub) -> None:
-    from .recipe import STARTS, GpuRecipe
-
     d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(GpuRecipe)})  # defaults, for --help
     p = sub.add_parser(
         "recipe",
@@ -558,15 +559,11 @@ def _add_analyze(sub) -> None:
 
 
 def _records(args: argparse.Namespace) -> None:
-    from .records import save_records
-
-    written = save_records(args.run, args.to)
+    written = records.save_records(args.run, args.to)
     print(f"{len(written)} files of {args.run}'s records -> {args.to}")
 
 
 def _add_records(sub) -> None:
-    from . import records
-
     p = sub.add_parser(
         "records",
         help="copy a main-job run's records (every evaluation, training records, log lines) without checkpoints",
@@ -611,16 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_check_data(sub)
     _add_records(sub)
 
-    from .serving.cli import add_serving_parsers  # serve, robot-client
-
-    add_serving_parsers(sub)
-
-    from .export.cli import add_export_parser  # export (ONNX)
-
-    add_export_parser(sub)
-
-    from .suites.libero.cli import add_libero_parser
-
+    add_serving_parsers(sub)  # serve, robot-client
+    add_export_parser(sub)  # export (ONNX)
     add_libero_parser(sub)
     return parser
 

@@ -26,7 +26,7 @@ def check_dataset(root: str | Path) -> list[str]:
     files = sorted((root / "data").glob("*/*.parquet"))
     if not files:
         return [f"{root / 'data'} holds no parquet files; the dataset has no frames (unfinished recording?)."]
-    import pandas as pd
+    import pandas as pd  # pandas: loaded when a dataset is checked
 
     problems = []
     frames = []

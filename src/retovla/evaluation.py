@@ -32,6 +32,7 @@ def load_checkpoint(
 ):
     """(policy, preprocessor, postprocessor) of a LeRobot checkpoint folder, any policy type; `float32` casts
     every weight to float32 (exact for bfloat16 weights; for CPUs without bfloat16 instructions)."""
+    # heavy (LeRobot, torch): loaded with a checkpoint; the grid and result files need neither
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins

@@ -39,11 +39,12 @@ from pathlib import Path
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
-from .checkpoints import record_checkpoints
+from .checkpoints import best_step, record_checkpoints
 from .evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
 from .pairs import batch_spec, record_pair_videos
 from .parallel import EvalPool
 from .records import check_data, data_listing_path
+from .report import write_report
 from .suites import DataBudget, EvalRun, Suite, get_suite
 from .suites.base import GENERATION_FILE
 from .training import RUNNERS, TINY_POLICY_DEFAULTS, Progress, launcher, lerobot_train_command, run_lerobot_train
@@ -436,8 +437,6 @@ def evaluate_policy(
     """The last checkpoint on the test split; with `val_episodes`, every saved checkpoint on the validation
     split and the best of them (`checkpoints.best_step`) on the test split too; each of those under every shift
     of `s.shifts` on the test starts (entry["shifts"][shift] = {"last": .., "best": ..}); in `pool` when given."""
-    from .checkpoints import best_step
-
     arm = Arm(k, gate)
     folder, name, stem = out / "eval" / f"seed{seed}", f"seed {seed} {_progress_name(arm)}", arm.name
     test = s.eval_run(progress=f"eval {name}")
@@ -481,8 +480,6 @@ def _shifted(s, suite, record, models: dict, folder: Path, stem: str, name: str,
 
 def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, command: str = "") -> Path:
     """Run (or resume) every phase and write the report; return the report's path."""
-    from .report import write_report
-
     out = Path(out).resolve()  # every recorded command names absolute folders
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

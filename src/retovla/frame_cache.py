@@ -140,7 +140,7 @@ def cache_frames(dataset: LeRobotDataset) -> LeRobotDataset:
 
 def main() -> None:
     """`lerobot-train` (same arguments, same run), its datasets served from the frame cache."""
-    from lerobot.scripts import lerobot_train
+    from lerobot.scripts import lerobot_train  # heavy (LeRobot's whole training stack): only as the entry point
 
     make = lerobot_train.make_train_eval_datasets
 

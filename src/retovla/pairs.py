@@ -64,7 +64,7 @@ def video_path(folder: Path, batch: Batch, start: int) -> Path:
 
 def video_frames(path: Path) -> int:
     """The frames of a video: one per environment step the episode took (LeRobot renders after each step)."""
-    import av
+    import av  # PyAV (FFmpeg): loaded when a video is read
 
     with av.open(str(path)) as container:
         stream = container.streams.video[0]

@@ -22,7 +22,6 @@ import re
 import shutil
 from pathlib import Path
 
-from .checkpoints import record_checkpoints
 from .suites.base import GENERATION_FILE
 from .training import LOG_LINE
 
@@ -32,6 +31,8 @@ def save_records(out: str | Path, to: str | Path) -> list[Path]:
     out, to = Path(out).resolve(), Path(to)
     if not (out / "train").is_dir():
         raise FileNotFoundError(f"{out} holds no main-job run (no train/ folder); pass the run's --out folder.")
+    from .checkpoints import record_checkpoints  # heavy: the plugin's gate classes (LeRobot, torch)
+
     written = [_copy(source, to / source.relative_to(out)) for source in sorted(out.glob("eval/**/*.json"))]
     for done in sorted(out.glob("train/seed*/*/done.json")):  # finished trainings only (one running is redone)
         record = record_checkpoints(json.loads(done.read_text()))  # with its checkpoints' steps and gates
@@ -81,7 +82,7 @@ def check_data(root: Path) -> None:
 def _content_hash(path: Path) -> str:
     if path.suffix != ".parquet":
         return hashlib.sha256(path.read_bytes()).hexdigest()
-    import pyarrow as pa
+    import pyarrow as pa  # pyarrow: loaded when a parquet file is hashed
     import pyarrow.parquet as pq
 
     table = pq.read_table(path).replace_schema_metadata(None)

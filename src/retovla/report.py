@@ -15,12 +15,14 @@ from lerobot_policy_retovla.registers import GATES
 
 from . import machine
 from .arms import DEFAULT_GATE, Arm, run_arm
-from .checkpoints import recorded_gates
+from .checkpoints import plot_validation, recorded_gates, validation_table
 from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
 from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
+from .recipe import PAPER_BENCHMARK, gpu_target
 from .stats import SE_LABEL, percent, percent_points
+from .suites import get_suite
 from .training import LOG_LINE
 
 ALPHA = 0.05
@@ -78,8 +80,6 @@ def comparison_tables(
     """The paired comparison of two sides' evaluation results (files of `retovla evaluate`): per suite spec the
     report's table, then per benchmark (all its specs together, e.g. the four LIBERO suites) its own tables,
     with their figures drawn into `plots` (`<benchmark>_skills.png`) when given."""
-    from .suites import get_suite
-
     specs = list(dict.fromkeys(r.get("suite", "") for r in baseline))
     if not specs or "" in specs:
         raise ValueError("the baseline's evaluation files name no suite; rerun them with `retovla evaluate`.")
@@ -166,7 +166,7 @@ def detectable_sentence(row: dict) -> str:
 # ------------------------------------------------------------------------------------------ plots
 def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str) -> list[str]:
     """One line per run whose log has the curve `name`; the lines' labels (empty: nothing drawn, no file)."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -194,7 +194,7 @@ def plot_curves(runs: list[dict], path: Path, name: str, ylabel: str, title: str
 
 
 def plot_success(cmp: dict, tasks: list[str], arm: Arm, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -263,7 +263,7 @@ def _ablation_table(rows: list[tuple], base_msr: float, several: bool) -> list[s
 
 def _plot_ablation(rows: list[tuple], modes: list[str], path: Path) -> None:
     """MSR against K with 95% CIs, one line per gate mode from the shared K=0 point (offset sideways)."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -334,8 +334,6 @@ data-parallel training through torchrun, LeRobot 0.7's launch).
 
 def _recipe_paragraph(suite) -> str:
     """Where the report points for the paper's budget: the recipe of its suite, else the paper's benchmark's."""
-    from .recipe import PAPER_BENCHMARK, gpu_target
-
     target = suite.gpu_target() or gpu_target(PAPER_BENCHMARK)
     prepared = "its demonstrations made first, " if target.prepare else ""
     return (
@@ -471,8 +469,6 @@ def _checkpoint_section(
 ) -> list[str]:
     """Last vs best on validation: validation success of every checkpoint, the steps chosen, and the test-split
     comparison of each policy's best checkpoint (`checkpoints.py`)."""
-    from .checkpoints import plot_validation, validation_table
-
     if not all("best" in r for r in runs):
         return [
             "## Checkpoints: the last only",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from scipy import stats
+from scipy.optimize import brentq
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -102,8 +103,6 @@ def mcnemar_minimum_detectable_difference(n: int, discordant: float, alpha: floa
     The exact test that the reports use is a little more conservative than this approximation. nan when no
     difference up to 1 is detectable (n < 4 at the defaults).
     """
-    from scipy.optimize import brentq
-
     if n <= 0:
         return float("nan")
     z_alpha, z_power = stats.norm.ppf(1 - alpha / 2), stats.norm.ppf(power)

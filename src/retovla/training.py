@@ -133,7 +133,7 @@ def _follow(proc: subprocess.Popen, log_file: str | Path | None, progress: Progr
             proc.terminate()
             proc.wait()
             raise
-    from tqdm import tqdm
+    from tqdm import tqdm  # 0.2 s: loaded when a training is followed, not with the parser
 
     bar = tqdm(total=progress.total, initial=progress.done, desc=progress.desc, unit="step")
     try:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 
+import numpy as np
 import torch
 
 from lerobot_policy_retovla.registers import GATES
@@ -115,8 +116,7 @@ class GateTracer:
 
 def _spearman(distance, gate) -> dict:
     """Spearman's rho and p of gate against distance; None for both when either is constant (undefined)."""
-    import numpy as np
-    from scipy import stats
+    from scipy import stats  # scipy: loaded on use
 
     if len(distance) < 3 or np.ptp(distance) == 0 or np.ptp(gate) == 0:
         return {"spearman_rho": None, "spearman_p": None}
@@ -127,8 +127,6 @@ def _spearman(distance, gate) -> dict:
 def gate_vs_distance(episodes: list[dict], layers: list[int], bins: int = 6) -> dict:
     """Across all chunks with a distance: Spearman of the gate (mean over tokens, layers averaged; and per
     layer) against the gripper-object distance, and the mean gate in `bins` equal-count distance bins."""
-    import numpy as np
-
     chunks = [c for e in episodes for c in e["chunks"] if c["distance"] is not None]
     distance = np.array([c["distance"] for c in chunks])
     gate = np.array([c["gate"]["mean"] for c in chunks])

@@ -63,7 +63,7 @@ def difference_maps(reto: dict[str, dict], baseline: dict[str, dict], top: int =
 
 def model_view(image: Tensor, config) -> Tensor:
     """The camera image (3 x H x W in [0, 1]) as the model sees it: LeRobot's resize with padding."""
-    from lerobot.policies.smolvla.modeling_smolvla import resize_with_pad
+    from lerobot.policies.smolvla.modeling_smolvla import resize_with_pad  # heavy: SmolVLA's modeling (transformers)
 
     size = config.resize_imgs_with_padding
     if size is None:

@@ -6,16 +6,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 
 def plot_analysis(result: dict, folder: str | Path, images: dict | None = None) -> list[Path]:
     """Write masses.png; for RetoVLA gate_sweep.png; maps.png when `images` (camera: 3 x H x W) are given;
     with a baseline delta_m_img.png; with rollouts outcome.png and noise_success.png, and with their gate trace
     gate_trace.png and (where the suite gives distances) gate_vs_distance.png. Returns the paths."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -128,7 +129,7 @@ def _plot_maps(result: dict, images: dict, folder: Path, plt, np) -> list[Path]:
     """maps.png: per camera, the mean attention map of each policy over frame 0 (Fig. 7a-b); with a
     baseline also RetoVLA minus baseline (blue: less attention; Fig. 7c-d), the most increased patches
     boxed in green and as bars (Fig. 7e)."""
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # matplotlib: loaded when a plot is drawn
 
     cameras = [k for k, m in result["maps"].items() if m["grid"] is not None and k in images]
     if not cameras:

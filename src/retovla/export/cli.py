@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .files import EXPORTERS, OPSET
+
 DESCRIPTION = """\
 Writes the policy of a checkpoint folder (RetoVLA, or LeRobot SmolVLA: K = 0) as two ONNX graphs, prefix.onnx
 (vision encoder + VLM + Spatial Context Aggregator + register K/V: once per observation) and flow_step.onnx
@@ -31,6 +33,7 @@ def load_for_export(checkpoint: str | Path):
     """(policy in float32 on CPU, preprocessor, postprocessor) of a LeRobot checkpoint folder (retovla or smolvla).
 
     A smolvla checkpoint is loaded as LeRobot's own SmolVLAPolicy, so its export is SmolVLA's network (K = 0)."""
+    # heavy (LeRobot; scipy through evaluation's statistics): loaded with the checkpoint, not for the parser
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
@@ -58,7 +61,7 @@ def load_for_export(checkpoint: str | Path):
 
 
 def _export(args: argparse.Namespace) -> None:
-    from .writer import export_policy
+    from .writer import export_policy  # heavy: torch (the graphs and their export)
 
     policy, pre, post = load_for_export(args.checkpoint)
     meta = export_policy(
@@ -82,8 +85,6 @@ def _export(args: argparse.Namespace) -> None:
 
 def add_export_parser(sub: argparse._SubParsersAction) -> None:
     """Adds `export` to the `retovla` subcommands."""
-    from .writer import EXPORTERS, OPSET
-
     p = sub.add_parser(
         "export",
         help="write a RetoVLA / SmolVLA checkpoint as ONNX (prefix + flow-step graphs) for onnxruntime",

@@ -7,15 +7,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tokenizers import Tokenizer
 
 FORMAT = "retovla-onnx/1"
 PREFIX_FILE, STEP_FILE, META_FILE = "prefix.onnx", "flow_step.onnx", "policy.json"
 STATS_FILE, TOKENIZER_FILE = "normalization.safetensors", "tokenizer.json"
+#: the ONNX opset and torch's exporters (writer.py; here, so that `retovla export --help` loads no torch)
+OPSET, EXPORTERS = 18, ("torchscript", "dynamo")
 
 
 def load_tokenizer(path: Path):
-    from tokenizers import Tokenizer
-
     return Tokenizer.from_file(str(path))
 
 

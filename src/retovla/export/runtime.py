@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from safetensors.numpy import load_file
 
 from .files import FORMAT, META_FILE, PREFIX_FILE, STEP_FILE, load_tokenizer, tokenize
 
@@ -17,7 +18,7 @@ class OnnxPolicy:
     space (the graphs and the Euler loop only)."""
 
     def __init__(self, directory: str | Path, providers: Sequence[str] | None = None, threads: int | None = None):
-        import onnxruntime as ort
+        import onnxruntime as ort  # optional (the `export` extra): needed once a policy runs
 
         self.directory = Path(directory)
         self.meta = json.loads((self.directory / META_FILE).read_text())
@@ -31,8 +32,6 @@ class OnnxPolicy:
         self.step = ort.InferenceSession(str(self.directory / STEP_FILE), options, providers=providers)
         self.stats = {}
         if self.meta.get("statistics"):
-            from safetensors.numpy import load_file
-
             self.stats = load_file(str(self.directory / self.meta["statistics"]))
         info = self.meta.get("tokenizer")
         self._tokenizer = load_tokenizer(self.directory / info["file"]) if info else None

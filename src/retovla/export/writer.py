@@ -6,17 +6,30 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
+import lerobot
 import numpy as np
 import torch
+from safetensors.numpy import save_file
 from torch import Tensor
 
-from .files import FORMAT, META_FILE, PREFIX_FILE, STATS_FILE, STEP_FILE, TOKENIZER_FILE, load_tokenizer, tokenize
+from .files import (
+    EXPORTERS,
+    FORMAT,
+    META_FILE,
+    OPSET,
+    PREFIX_FILE,
+    STATS_FILE,
+    STEP_FILE,
+    TOKENIZER_FILE,
+    load_tokenizer,
+    tokenize,
+)
 from .graphs import FlowStepGraph, PrefixGraph
 from .runtime import OnnxPolicy
 
-OPSET = 18
 #: probe prompts whose token ids must agree between LeRobot's tokenizer step and the exported tokenizer
 TOKENIZER_PROBES = ("pick up the red block and place it in the bowl", "open the drawer", "", "a " * 80)
 
@@ -148,7 +161,7 @@ def export_policy(
     tokenizer); None exports the model alone. With `verify`, the runner is checked against the PyTorch
     policy on random inputs (max |delta v| of a flow step and of a whole chunk, recorded in policy.json).
     """
-    import onnx
+    import onnx  # optional (the `export` extra): this module loads without it
 
     check_exportable(policy)
     out = Path(out)
@@ -192,8 +205,6 @@ def export_policy(
 
     processing, stats = _processing(config, preprocessor, postprocessor)
     if stats:
-        from safetensors.numpy import save_file
-
         save_file(stats, str(out / STATS_FILE))
     tokenizer = _tokenizer_info(preprocessor, out)
     if preprocessor is not None and tokenizer is None:
@@ -236,20 +247,15 @@ def export_policy(
     return meta
 
 
-EXPORTERS = ("torchscript", "dynamo")
-
-
 def _export(module, args, path: Path, input_names, output_names, dynamic_axes, opset: int, exporter: str) -> None:
     """torch.onnx.export of one graph. "torchscript" (default): torch's tracing exporter, about 10x faster
     than "dynamo" on these graphs (tiny model: 4 s against 130 s on 2 cores) with the same actions; "dynamo":
     torch.export + onnxscript, the exporter torch keeps developing (the TorchScript one is deprecated)."""
-    import warnings
-
     if exporter not in EXPORTERS:
         raise ValueError(f"exporter must be one of {EXPORTERS}; got {exporter!r}")
     kwargs = {"dynamic_axes": dynamic_axes, "do_constant_folding": True}
     if exporter == "dynamo":  # dynamic_shapes follow forward's signature: fixed arguments, then *varargs
-        from torch.export import Dim
+        from torch.export import Dim  # torch.export (dynamo's tracer): loaded for the dynamo exporter only
 
         specs = [{axis: Dim.DYNAMIC for axis in dynamic_axes.get(n, {})} or None for n in input_names]
         fixed = module.fixed_args
@@ -269,12 +275,11 @@ def _export(module, args, path: Path, input_names, output_names, dynamic_axes, o
 
 
 def _versions() -> dict:
-    import lerobot
-    import onnx
+    import onnx  # optional (the `export` extra)
 
     versions = {"torch": torch.__version__, "onnx": onnx.__version__, "lerobot": getattr(lerobot, "__version__", "?")}
     try:
-        import onnxruntime
+        import onnxruntime  # optional (the `export` extra)
 
         versions["onnxruntime"] = onnxruntime.__version__
     except ImportError:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 
+from .client import run_robot_client
 from .security import MAKE_TOKEN, read_pem, read_token
 
 MB = 1024 * 1024
@@ -141,9 +144,7 @@ def _names(text: str | None) -> tuple[str, ...] | None:
 
 def serve_command(args: argparse.Namespace) -> None:
     """`retovla serve`: read the token and TLS files, load and serve the checkpoint until Ctrl-C."""
-    import signal
-    import threading
-
+    # heavy (LeRobot's remote inference, torch): loaded when a server starts, not for the parser
     from .contract import parse_camera
     from .server import serve
 
@@ -152,7 +153,7 @@ def serve_command(args: argparse.Namespace) -> None:
         raise ValueError("TLS needs both --tls-cert and --tls-key")
     tls = (read_pem(args.tls_cert, "--tls-cert"), read_pem(args.tls_key, "--tls-key")) if args.tls_cert else None
     if args.device is None:
-        import torch
+        import torch  # heavy: torch, loaded when a server starts
 
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     server = serve(
@@ -193,8 +194,6 @@ def serve_command(args: argparse.Namespace) -> None:
 
 def robot_client_command(args: argparse.Namespace) -> None:
     """`retovla robot-client`: LeRobot's rollout options after `--`, ours before."""
-    from .client import run_robot_client
-
     lerobot_args = args.lerobot_args[1:] if args.lerobot_args[:1] == ["--"] else args.lerobot_args
     if not lerobot_args:
         raise ValueError("give LeRobot's lerobot-rollout options after --, e.g. -- --robot.type=... (see --help)")

@@ -10,6 +10,7 @@ that were not given (`--inference.type=remote`, `--inference.endpoint` from `--s
 
 from __future__ import annotations
 
+import logging
 import sys
 from pathlib import Path
 
@@ -75,14 +76,13 @@ def run_robot_client(
     tls_ca: Path | None = None,
 ) -> None:
     """Run LeRobot's `lerobot-rollout` with `rollout_args(...)`, the token and TLS authority in a private file."""
-    import logging
-
     security = write_zenoh_security("client", token=token, tls_ca=tls_ca)
     try:
         file = None if security is None else security.config_file
         args = rollout_args(lerobot_args, server, deployment, semantics, tls=tls_ca is not None, security_file=file)
         for warning in exposure_warnings(host_of(_given(args)[ENDPOINT]), token, tls_ca is not None, side="client"):
             logging.getLogger(__name__).warning(warning)
+        # heavy (LeRobot's rollout script and its robot stack): loaded when a robot runs
         from lerobot.remote_inference import AdmissionDeniedError
         from lerobot.scripts import lerobot_rollout
 

@@ -14,7 +14,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from lerobot.configs import PreTrainedConfig
 from lerobot.inference import FeatureSpec
+from lerobot.utils.import_utils import register_third_party_plugins
 
 STATE = "observation.state"
 CAMERA_PREFIX = "observation.images."
@@ -50,9 +52,6 @@ def deployment_features(
     `cameras`: {camera name (without `observation.images.`): (height, width)} the robot sends instead of
     the checkpoint's size. Placeholder cameras (`empty_camera_*`) are the policy's own and not declared.
     """
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.utils.import_utils import register_third_party_plugins
-
     register_third_party_plugins()  # policy types of plugins, `retovla` among them
     config = PreTrainedConfig.from_pretrained(checkpoint)
     found = dataset_names(checkpoint)

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .security import write_zenoh_security
+
 
 @dataclass(frozen=True)
 class Link:
@@ -37,6 +39,7 @@ class Link:
 
     def config(self, security_file: str | None, action_timeout_s: float = 60.0, handshake_timeout_s: float = 10.0):
         """LeRobot's `RemoteInferenceConfig` of one robot (plain chunks appended: no playback cursors)."""
+        # heavy (LeRobot's remote inference: Zenoh, torch): loaded when a robot connects
         from lerobot.inference import RemoteInferenceConfig
 
         return RemoteInferenceConfig(
@@ -52,6 +55,7 @@ class Link:
 
 def admitted_client(config, deadline: float, record: dict):
     """LeRobot's `RemoteClient`, connected and admitted; a BUSY refusal connects again until `deadline`."""
+    # heavy (LeRobot's remote inference: Zenoh, torch): loaded when a robot connects
     from lerobot.remote_inference import AdmissionDeniedError, RemoteClient
 
     while True:
@@ -76,6 +80,7 @@ def admitted_client(config, deadline: float, record: dict):
 
 def request(client, observation_id: str, rng: np.random.Generator, timeout_s: float | None = None):
     """(LeRobot's `ChunkRequest` of a random observation of the deployment's features, its request id)."""
+    # heavy (LeRobot's remote inference: Zenoh, torch): loaded when a robot connects
     from lerobot.inference import ChunkRequest, ExecutionMode, ObservationSnapshot
     from lerobot.policies.rtc.action_queue import QueueSnapshot
 
@@ -95,6 +100,7 @@ def request(client, observation_id: str, rng: np.random.Generator, timeout_s: fl
 
 
 def _robot(link, security_file, cid, requests, deadline, admission_deadline, timeout, out, barrier):
+    # heavy (LeRobot's remote inference: Zenoh, torch): loaded when a robot connects
     from lerobot.remote_inference import ProtocolError
 
     rng = np.random.default_rng(cid)
@@ -177,8 +183,6 @@ def run_load_test(
     distinct sessions and instances the robots had), the errors, and latency percentiles (observation
     sent to chunk received, waiting behind other robots' inference included).
     """
-    from .security import write_zenoh_security
-
     link = link if isinstance(link, Link) else Link(link)
     security = write_zenoh_security("client", token=link.token, tls_ca=link.tls_ca)
     security_file = None if security is None else str(security.config_file)

@@ -37,12 +37,22 @@ from pathlib import Path
 from typing import Any
 
 from lerobot.inference import PolicyRunner
-from lerobot.remote_inference import PolicyServer, ServerConfig, SessionWorker
+from lerobot.remote_inference import (
+    ExecutionConfig,
+    ModelConfig,
+    PolicyServer,
+    ServerConfig,
+    SessionWorker,
+    load_deployment,
+)
 from lerobot.remote_inference.codec import encode_message
 from lerobot.remote_inference.protocol import ErrorCode, MessageType
-from lerobot.transport import ZenohTransport
+from lerobot.transport import ZenohConfig, ZenohTransport
+from lerobot.utils.import_utils import register_third_party_plugins
 
+from .contract import deployment_features
 from .screen import LEROBOT_LIMITS, limits_for, screen
+from .security import endpoint, exposure_warnings, free_port, write_zenoh_security
 
 logger = logging.getLogger(__name__)
 
@@ -215,9 +225,6 @@ class RetoVLAServer:
     """LeRobot's remote-inference server with `max_clients` session slots (see the module docstring)."""
 
     def __init__(self, config: ServerConfig, settings: ServerSettings | None = None):
-        from lerobot.remote_inference import load_deployment
-        from lerobot.utils.import_utils import register_third_party_plugins
-
         settings = settings or ServerSettings()
         if settings.max_clients < 1:
             raise ValueError(f"--max-clients must be at least 1, not {settings.max_clients}")
@@ -399,11 +406,6 @@ def server_config(
     zenoh_config_file: str | None = None,
 ) -> ServerConfig:
     """LeRobot's `ServerConfig` for a checkpoint, its features read from it (`contract.deployment_features`)."""
-    from lerobot.remote_inference import ExecutionConfig, ModelConfig
-    from lerobot.transport import ZenohConfig
-
-    from .contract import deployment_features
-
     features, action = deployment_features(checkpoint, semantics, cameras, state_names, action_names)
     return ServerConfig(
         deployment=deployment,
@@ -444,8 +446,6 @@ def serve(
     certificate, PEM key) paths; robots then connect to `tls/HOST:PORT` with the certificate's authority.
     `config`: `server_config`'s options (deployment, semantics, device, fps, cameras, names, deadlines).
     """
-    from .security import endpoint, exposure_warnings, free_port, write_zenoh_security
-
     warnings = exposure_warnings(host, token, tls is not None)
     limits_for(max_message_bytes)  # refuse a bad limit before loading anything
     port = port or free_port(host)

@@ -35,7 +35,10 @@ import importlib
 import importlib.util
 import sys
 
+from lerobot.envs.configs import EnvConfig
 from lerobot.sim import LocalVectorEnv, SimSettings
+
+from . import SUITES
 
 #: The module each suite's env type lives in, relative to the suite's package (see `SUITES`).
 MODULE = "lerobot_env"
@@ -47,10 +50,6 @@ def register_env_types() -> dict[str, type]:
     """Import every suite's `lerobot_env` module (registration is all they do); return {env type: config class}.
 
     A suite without such a module simply has no LeRobot env type."""
-    from lerobot.envs.configs import EnvConfig
-
-    from . import SUITES
-
     for target in SUITES.values():
         name = f"{target.partition(':')[0]}.{MODULE}"
         if importlib.util.find_spec(name) is not None:

@@ -12,13 +12,14 @@ from pathlib import Path
 
 def identity_pipeline():
     """A LeRobot processor pipeline that passes observations through unchanged (env side of eval_policy)."""
-    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor import PolicyProcessorPipeline  # heavy (LeRobot, torch): see the module docstring
 
     return PolicyProcessorPipeline(steps=[])
 
 
 def identity_processors():
     """(preprocessor, postprocessor) that pass observations and actions through unchanged."""
+    # heavy (LeRobot, torch): see the module docstring
     from lerobot.processor import PolicyProcessorPipeline, policy_action_to_transition, transition_to_policy_action
 
     post = PolicyProcessorPipeline(
@@ -35,7 +36,7 @@ def eval_batch(
     `env_processors`: LeRobot's (env preprocessor, env postprocessor) of the suite (None: identity).
 
     Returns LeRobot's per-episode records ({"episode_ix", "seed", "success", "sum_reward", ...})."""
-    import torch
+    import torch  # heavy (torch, LeRobot's eval script): see the module docstring
     from lerobot.scripts.lerobot_eval import eval_policy
 
     env_pre, env_post = env_processors or (identity_pipeline(), identity_pipeline())

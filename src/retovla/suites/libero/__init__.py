@@ -14,6 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import Batch, DataBudget, EvalRun, GpuTarget, OpenEnvs, Suite, episode
+from .demos import LiberoDemoSettings, generate_libero_dataset
+from .env import SUITES, check_suite, max_steps, task_languages
+from .evaluation import check_init_states, image_size_for_policy, rollout_batch, vector_env
+from .setup import configure
 
 
 @dataclass(frozen=True)
@@ -45,11 +49,7 @@ class LiberoSuite(Suite):
     validation_start = 500_000  # random-placement seeds (training demos use 0, 1, ...; tests the fixed states)
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
-        from .setup import configure
-
         configure()  # before hf-libero is imported: offline assets, this install's config.yaml
-        from .env import check_suite
-
         super().__init__(check_suite(selection or "libero_spatial"), options, tasks)
         self.task_ids = task_ids(tasks)
         bad = [t for t in self.task_ids or [] if not 0 <= t < 10]
@@ -61,8 +61,6 @@ class LiberoSuite(Suite):
     def gpu_target(cls) -> GpuTarget:
         """LeRobot's `lerobot/libero` (the four suites in one dataset), each suite evaluated on its 50 fixed init
         states (one episode per state) without fast rendering, as hub-trained checkpoints are (docs/libero.md)."""
-        from .env import SUITES
-
         return GpuTarget(
             suite=cls.name,
             dataset=("--dataset.repo_id=lerobot/libero", "--dataset.video_backend=torchcodec"),
@@ -77,8 +75,6 @@ class LiberoSuite(Suite):
         return [task_name(self.selection, t) for t in ids]
 
     def build_data(self, root: Path, data: DataBudget) -> dict:
-        from .demos import LiberoDemoSettings, generate_libero_dataset
-
         settings = LiberoDemoSettings(
             suite=self.selection,
             task_ids=self.task_ids,
@@ -92,16 +88,11 @@ class LiberoSuite(Suite):
 
     def _horizon(self, policy, run: EvalRun) -> tuple[int, int]:
         """(image size, step limit): the checkpoint's size and LeRobot's per-suite limit unless `run` gives them."""
-        from .env import max_steps
-        from .evaluation import image_size_for_policy
-
         return run.image_size or image_size_for_policy(policy), run.episode_length or max_steps(self.selection)
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task, from init states start, start + 1, ..., the
         task's first `run.videos` episodes saved as videos (`Suite.batch_videos`: LeRobot renders the first camera)."""
-        from .evaluation import check_init_states, rollout_batch, vector_env
-
         fixed = run.split == "test"  # validation: random placement seeds, never the benchmark's init states
         if fixed:
             check_init_states(self.first_start(run), run.episodes)
@@ -114,8 +105,6 @@ class LiberoSuite(Suite):
         return [episode(batch.task, state, won, task_id=task_id) for state, won in done]
 
     def protocol(self, policy, run: EvalRun) -> dict:
-        from .env import task_languages
-
         first, (image_size, episode_length) = self.first_start(run), self._horizon(policy, run)
         last = first + run.episodes - 1
         starts = f"LIBERO's fixed init states {first}..{last} of each task"
@@ -150,7 +139,7 @@ class LiberoSuite(Suite):
         )
 
     def extra_tables(self, baseline: list[dict], candidate: list[dict], plot: Path | None = None) -> list[str]:
-        from .tables import tables_markdown
+        from .tables import tables_markdown  # scipy (the paired statistics), matplotlib: loaded for the tables
 
         title = "### In the paper's format (LIBERO appendix tables)"  # Table II, appendix tables, Fig. 6's skills
         return [title, "", tables_markdown(baseline, candidate, plot=plot)]

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from . import setup as libero_setup
+from .env import SUITES, make_env
+from .skills import skills_markdown
+
 
 def _check(args: argparse.Namespace) -> None:
-    from . import setup as libero_setup
-
     if args.fix:
         print(f"assets: {libero_setup.link_assets()} -> {libero_setup.bundled_assets_dir()}")
         libero_setup.install_robosuite_macros()
@@ -18,8 +20,6 @@ def _check(args: argparse.Namespace) -> None:
         raise RuntimeError("LIBERO can not run offline here:\n  - " + "\n  - ".join(found))
     print(f"LIBERO offline: ok (assets {libero_setup.libero_benchmark_dir() / 'assets'})")
     if args.build:
-        from .env import SUITES, make_env
-
         for suite in SUITES:
             env = make_env(suite, 0, image_size=64, init_states=True)
             env.reset(seed=0)
@@ -28,8 +28,6 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def _skills(args: argparse.Namespace) -> None:
-    from .skills import skills_markdown
-
     print(skills_markdown())
 
 

@@ -70,6 +70,7 @@ def dataset_features(image_size: int) -> dict:
 
 def policy_frame(obs: dict) -> dict:
     """One env observation through LeRobot's eval pipeline: {image keys: (H, W, 3) uint8, state: (8,) float32}."""
+    # heavy (LeRobot's env pipeline, torch): loaded when a frame is recorded
     import torch
     from lerobot.envs.utils import preprocess_observation
     from lerobot.processor.env_processor import LiberoProcessorStep
@@ -125,7 +126,7 @@ def generate_libero_dataset(
     progress: bool = True,
 ):
     """Write scripted demonstrations to `root` (must not exist); return (dataset, report)."""
-    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets import LeRobotDataset  # heavy (LeRobot's datasets): loaded when data is written
     from tqdm import tqdm
 
     settings = settings or LiberoDemoSettings()

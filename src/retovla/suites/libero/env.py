@@ -40,7 +40,7 @@ def _lerobot_libero():
     """LeRobot's LIBERO module, imported after `configure()` (offline assets, this install's config.yaml):
     hf-libero reads its config when first imported, so nothing here imports it at module level."""
     configure()
-    import lerobot.sim.integrations.libero
+    import lerobot.sim.integrations.libero  # hf-libero, robosuite: only after configure()
 
     return lerobot.sim.integrations.libero
 
@@ -59,7 +59,7 @@ def task_goals(suite: str) -> list[list[list[str]]]:
     """Each task's BDDL goal predicates (`[["on", "akita_black_bowl_1", "plate_1"]]`), read by LIBERO's own
     parser from the task's BDDL file: no simulator is built."""
     _lerobot_libero()  # configure() first, then LIBERO's modules (its parser lives in libero.libero.envs)
-    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem  # hf-libero: only after configure()
 
     s = task_suite(suite)
     return [robosuite_parse_problem(s.get_task_bddl_file_path(i))["goal_state"] for i in range(len(s.tasks))]
@@ -122,7 +122,7 @@ class _FastRendering:
         return observation, info
 
     def _apply_fast_render(self) -> None:
-        import mujoco
+        import mujoco  # MuJoCo: loaded with the simulator
 
         sim = self._env.sim
         context = sim._render_context_offscreen

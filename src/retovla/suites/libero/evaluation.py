@@ -64,6 +64,7 @@ def vector_env(
     (`lerobot_envs.vector_env`). A reset with seed s takes init state s (`init_state_from_seed`), or with
     `fixed=False` LIBERO's random placement of that seed; a finished env is not stepped again until the
     next rollout."""
+    # LeRobot's sim and env configs: loaded when envs are made
     from ..lerobot_envs import vector_env as lerobot_vector_env
     from .lerobot_env import LiberoEnvConfig
 

@@ -25,6 +25,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import LiberoEnvConfig as LeRobotLiberoConfig
 
 from ..lerobot_envs import register_integration
+from . import env as libero_env
+from .env import check_suite, fast_env_class, task_suite
 
 
 @EnvConfig.register_subclass("retovla_libero")
@@ -44,9 +46,7 @@ class LiberoEnvConfig(LeRobotLiberoConfig):
 
 @functools.cache
 def _lerobot_libero():
-    from .env import _lerobot_libero
-
-    return _lerobot_libero()  # configure() once, then LeRobot's LIBERO integration
+    return libero_env._lerobot_libero()  # configure() once, then LeRobot's LIBERO integration
 
 
 def canonical_observation(obs) -> dict:
@@ -71,8 +71,6 @@ def env_fns(
     from init state i with LeRobot's stride (as LeRobot's `libero` integration makes its `LiberoEnv`s).
     `options` are LeRobot's LIBERO env arguments (camera_name, init_states, control_mode, episode_length,
     camera_name_mapping, is_libero_plus)."""
-    from .env import check_suite, task_suite
-
     kwargs = dict(gym_kwargs or {})
     selected = kwargs.pop("task_ids", None)
     kwargs |= options | {"fast_render": fast_render, "init_state_from_seed": init_state_from_seed, "n_envs": n_envs}
@@ -90,8 +88,6 @@ def env_fns(
 def _make_env(suite: str, task_id: int, episode_index: int, kwargs: dict):
     """One env of a task: LeRobot's `LiberoEnv` arguments (as its LIBERO integration passes them) plus
     `fast_render`; it takes init state `episode_index`, then every `n_envs`-th after."""
-    from .env import fast_env_class, task_suite
-
     return fast_env_class()(
         task_suite=task_suite(suite), task_id=task_id, task_suite_name=suite, episode_index=episode_index, **kwargs
     )

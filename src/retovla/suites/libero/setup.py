@@ -29,6 +29,8 @@ import os
 import shutil
 from pathlib import Path
 
+import yaml
+
 #: Asset folders the LIBERO suites load meshes from (checked for presence and content).
 REQUIRED_ASSET_DIRS = (
     "articulated_objects",
@@ -114,15 +116,13 @@ def config_dir() -> Path:
     """Where hf-libero's config.yaml lives for this project: `$LIBERO_CONFIG_PATH`, else `$RETOVLA_HOME/libero`."""
     if os.environ.get("LIBERO_CONFIG_PATH"):
         return Path(os.environ["LIBERO_CONFIG_PATH"])
-    from lerobot_policy_retovla.vlm_home import retovla_home
+    from lerobot_policy_retovla.vlm_home import retovla_home  # the plugin package loads LeRobot and torch
 
     return retovla_home() / "libero"
 
 
 def write_config(directory: Path) -> Path:
     """Write (or refresh) `<directory>/config.yaml` with the paths of the installed hf-libero."""
-    import yaml
-
     bench = libero_benchmark_dir()
     if bench is None:
         raise RuntimeError(f"hf-libero is not installed: {INSTALL_HINT}")
@@ -152,8 +152,6 @@ def user_config_file() -> Path:
 
 def _stale_paths(path: Path) -> list[str]:
     """The keys of config.yaml `path` whose folder does not exist (empty when the file is absent or sound)."""
-    import yaml
-
     if not path.is_file():
         return []
     current = yaml.safe_load(path.read_text()) or {}
@@ -191,7 +189,7 @@ def configure() -> Path:
     missing = _missing_dirs(bundle)
     if missing:
         raise RuntimeError(f"The LIBERO asset bundle at {bundle} lacks {missing}: {INSTALL_HINT}")
-    import libero.libero as libero_root
+    import libero.libero as libero_root  # hf-libero reads its config when imported: only once it is written
 
     libero_root._assets_path_cache = str(bundle)
     return bundle

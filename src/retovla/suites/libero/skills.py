@@ -15,6 +15,8 @@ from __future__ import annotations
 import functools
 import re
 
+from .env import SUITES, task_goals, task_languages
+
 WORKING_MEMORY = "Working Memory"
 SPATIAL = "Global & 3D Spatial Reasoning"
 PRECISION = "Local Precision"
@@ -76,8 +78,6 @@ def task_skills(language: str, goal: list[list[str]]) -> tuple[str, ...]:
 @functools.cache
 def benchmark_tasks() -> dict[str, tuple[str, list[list[str]]]]:
     """`<suite>/<index>` -> (instruction, BDDL goal) of the 40 tasks of the four suites (hf-libero's files)."""
-    from .env import SUITES, task_goals, task_languages
-
     return {
         f"{suite}/{i}": task
         for suite in SUITES

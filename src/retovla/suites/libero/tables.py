@@ -161,7 +161,7 @@ def skill_table(breakdown: dict[str, dict], base_name: str = "SmolVLA", cand_nam
 
 def plot_skills(breakdown: dict[str, dict], path: Path, cand_name: str = "RetoVLA") -> None:
     """Fig. 6's plot: the change in success per category with its paired 95% interval."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

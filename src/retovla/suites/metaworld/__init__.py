@@ -13,7 +13,8 @@ from pathlib import Path
 
 from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
 from ..rollout import identity_processors
-from .env import EVAL_SEED_BASE, SHIFTS, VALIDATION_SEED_BASE
+from .demos import generate_dataset
+from .env import EVAL_SEED_BASE, SHIFTS, SUITES, VALIDATION_SEED_BASE, EnvSettings, suite_tasks
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,6 @@ class MetaWorldSuite(Suite):
     shifts = SHIFTS
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
-        from .env import suite_tasks
-
         super().__init__(selection or "spatial", options, tasks)
         self._tasks = list(suite_tasks(tasks or self.selection))
         self._envs = OpenEnvs()  # the vector envs of the batch being evaluated
@@ -47,25 +46,21 @@ class MetaWorldSuite(Suite):
         return list(self._tasks)
 
     def env_settings(self, image_size: int, episode_length: int | None = None, shift: str | None = None):
-        from .env import EnvSettings
-
         horizon = episode_length or self.options.episode_length
         return EnvSettings(self.options.cameras, image_size, horizon, shift=shift)
 
     def build_data(self, root: Path, data: DataBudget) -> dict:
-        from .demos import generate_dataset
-
         settings = self.env_settings(data.image_size)
         _, report = generate_dataset(root, tuple(self._tasks), data.episodes_per_task, settings, data.action_noise)
         return dataclasses.asdict(report)
 
     def expert(self):
-        from .evaluation import ScriptedExpertPolicy
+        from .evaluation import ScriptedExpertPolicy  # heavy: the scripted expert is a LeRobot policy (torch)
 
         return ScriptedExpertPolicy(), *identity_processors()
 
     def _settings(self, policy, run: EvalRun):
-        from .evaluation import ScriptedExpertPolicy, settings_for_policy
+        from .evaluation import ScriptedExpertPolicy, settings_for_policy  # heavy: LeRobot, torch
 
         horizon = run.episode_length or self.options.episode_length
         if isinstance(policy, ScriptedExpertPolicy):  # it has no image features: render as the options say
@@ -74,7 +69,7 @@ class MetaWorldSuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task (kept open for the next batch of that size)."""
-        from .evaluation import bind_expert, vector_env
+        from .evaluation import bind_expert, vector_env  # heavy: LeRobot, torch
 
         settings = self._settings(policy, run)
         key = (batch.task, batch.count, dataclasses.astuple(settings))
@@ -97,8 +92,6 @@ class MetaWorldSuite(Suite):
         self._envs.close()
 
     def describe(self, data: DataBudget, run: EvalRun) -> tuple[str, str, str]:
-        from .env import SUITES
-
         start = "1,000,000 + i" if run.start is None else f"{run.start:,} + i"
         named = (
             f"the offline Meta-World {self.selection} suite" if self.selection in SUITES else "offline Meta-World tasks"

@@ -69,7 +69,7 @@ def generate_dataset(
     progress: bool = True,
 ):
     """Write scripted-expert demonstrations of `tasks` to `root` (must not exist); return (dataset, report)."""
-    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets import LeRobotDataset  # heavy (LeRobot's datasets): loaded when data is written
     from tqdm import tqdm
 
     settings = settings or EnvSettings()

@@ -120,7 +120,7 @@ def fast_env_class() -> type:
 def _lerobot_metaworld():
     """LeRobot's Meta-World module; MuJoCo renders headless through EGL unless MUJOCO_GL says otherwise."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import lerobot.sim.integrations.metaworld
+    import lerobot.sim.integrations.metaworld  # Meta-World, MuJoCo: only after MUJOCO_GL is set
 
     return lerobot.sim.integrations.metaworld
 
@@ -169,7 +169,7 @@ class _FastRendering:
         if self.fast_render:
             self._env.model.vis.quality.shadowsize = 0
             self._env.model.vis.quality.offsamples = 0
-        import mujoco
+        import mujoco  # MuJoCo: loaded with the simulator, after MUJOCO_GL is set
 
         self._camera_ids = {c: mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras}
         if self.shift == "placement":
@@ -225,7 +225,7 @@ def placements_outside(env, widening: float) -> np.ndarray:
 
 def orbit_camera(model, camera_id: int, degrees: float, pivot: tuple[float, float, float]) -> None:
     """Turn a fixed camera about the vertical axis through `pivot`: its position and its orientation (x' = R x)."""
-    import mujoco
+    import mujoco  # MuJoCo: loaded with the simulator, after MUJOCO_GL is set
 
     half = np.deg2rad(degrees) / 2
     turn = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])  # the rotation about z, as MuJoCo's (w, x, y, z)

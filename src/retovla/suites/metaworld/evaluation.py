@@ -44,6 +44,7 @@ def vector_env(task: str, count: int, settings: EnvSettings):
     """`count` envs of one task stepped together: LeRobot's `LocalVectorEnv` of the `retovla_metaworld` env
     type (`lerobot_envs.vector_env`), env j reset with seed j of the rollout's seeds, a finished env not
     stepped again until the next rollout."""
+    # LeRobot's sim and env configs: loaded when envs are made
     from ..lerobot_envs import vector_env as lerobot_vector_env
     from .lerobot_env import MetaWorldEnvConfig
 

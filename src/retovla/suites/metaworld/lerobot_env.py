@@ -27,7 +27,7 @@ from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from ..lerobot_envs import parse_cameras, register_integration, suite_settings
-from .env import CAMERAS, EnvSettings, camera_keys
+from .env import CAMERAS, EnvSettings, camera_keys, make_env, suite_tasks
 
 #: What the 4 numbers of the state and of an action are (LeRobot's Meta-World names).
 STATE_NAMES = ("eef.x", "eef.y", "eef.z", "gripper.opening")
@@ -84,8 +84,6 @@ class MetaWorldEnvConfig(EnvConfig):
 def env_fns(task: str, n_envs: int, settings: dict) -> dict[str, dict[int, list]]:
     """LeRobot's integration entry: {group: {task id: [n_envs `FastMetaworldEnv` factories]}}, a group per
     comma-separated part of `task` (a suite: its tasks in order; a v3 task name: that task)."""
-    from .env import make_env, suite_tasks
-
     env_settings = EnvSettings(**settings)
     groups = [g.strip() for g in task.split(",") if g.strip()]
     return {

@@ -14,12 +14,16 @@ task must have them (a camera a task lacks is an error).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, GpuTarget, OpenEnvs, Suite, names
 from ..rollout import identity_processors
-from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE
+from .demos import generate_dataset
+from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE, check_cameras
+from .scene import CAMERAS
+from .tasks import get_task, task_names
 
 #: the paper-scale recipe's demonstrations (docs/sim.md, "GPU recipe"): our choices, the paper states none
 RECIPE_DATA, RECIPE_BUDGET = "data/sim", DataBudget(episodes_per_task=50, image_size=256, action_noise=0.1)
@@ -57,10 +61,6 @@ class SimSuite(Suite):
     )
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
-        from .env import check_cameras
-        from .scene import CAMERAS
-        from .tasks import get_task, task_names
-
         super().__init__(selection, options, tasks)
         self._tasks = list(task_names(tasks or selection))
         specs = [get_task(t) for t in self._tasks]
@@ -108,22 +108,18 @@ class SimSuite(Suite):
         }
 
     def build_data(self, root: Path, data: DataBudget) -> dict:
-        import json
-
-        from .demos import generate_dataset
-
         kwargs = {t: self.env_kwargs(t, data.image_size) for t in self._tasks}
         _, report = generate_dataset(root, kwargs, data.episodes_per_task, data.action_noise)
         (Path(root) / GENERATION_FILE).write_text(json.dumps(report, indent=2))
         return report
 
     def expert(self):
-        from .evaluation import SimExpertPolicy
+        from .evaluation import SimExpertPolicy  # heavy: the scripted expert is a LeRobot policy (torch)
 
         return SimExpertPolicy(), *identity_processors()
 
     def _image_size(self, policy, run: EvalRun) -> int:
-        from .evaluation import SimExpertPolicy, check_policy_cameras, policy_image_size
+        from .evaluation import SimExpertPolicy, check_policy_cameras, policy_image_size  # heavy: LeRobot, torch
 
         if isinstance(policy, SimExpertPolicy):  # no image inputs: render as the run says
             return run.image_size or 64
@@ -132,7 +128,7 @@ class SimSuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """One `eval_policy` call on `batch.count` envs of the task (kept open for the next batch of that size)."""
-        from .evaluation import bind_expert, vector_env
+        from .evaluation import bind_expert, vector_env  # heavy: LeRobot, torch
 
         kwargs = self.env_kwargs(batch.task, self._image_size(policy, run), run.episode_length)
         key = (batch.count, tuple(sorted((k, str(v)) for k, v in kwargs.items())))
@@ -164,7 +160,7 @@ class SimSuite(Suite):
         self._envs.close()
 
     def extra_tables(self, baseline: list[dict], candidate: list[dict], plot: Path | None = None) -> list[str]:
-        from .paper import paper_beside_ours
+        from .paper import paper_beside_ours  # scipy (the paired statistics): loaded for the tables
 
         return paper_beside_ours(baseline, candidate)
 

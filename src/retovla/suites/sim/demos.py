@@ -56,7 +56,7 @@ def generate_dataset(
 ) -> tuple[object, dict]:
     """Write expert demos of every task of `env_kwargs` ({task: SimEnv keyword arguments}) to `root` (must
     not exist); return (dataset, report). Every task must observe the same cameras at the same size."""
-    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets import LeRobotDataset  # heavy (LeRobot's datasets): loaded when data is written
     from tqdm import tqdm
 
     check_request(root, episodes, TRAIN_SEED_BASE, VALIDATION_SEED_BASE)

@@ -26,8 +26,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .control import ACTION_NAMES
-from .scene import CAMERAS, TIMESTEP
+from .control import ACTION_DIM, ACTION_NAMES, OSC, TORQUE_HOLD
+from .scene import ARM_JOINTS, CAMERAS, INIT_QPOS, TIMESTEP, check_headless_rendering, compose, mujoco_module
+from .tasks import get_task
 
 TRAIN_SEED_BASE = 0
 VALIDATION_SEED_BASE = 500_000
@@ -72,8 +73,6 @@ def check_cameras(task, cameras) -> tuple[str, ...]:
 
 
 def _mujoco():
-    from .scene import mujoco_module
-
     return mujoco_module()
 
 
@@ -84,8 +83,6 @@ def task_model(task):
     """The compiled MjModel of a task (compiled once per process; each env gets its own copy)."""
     mujoco = _mujoco()
     if task.name not in _MODELS:
-        from .scene import compose
-
         model = mujoco.MjModel.from_xml_string(compose(task.xml()))
         model.vis.quality.shadowsize = 0  # fast rendering: no shadow maps, no multisampling
         model.vis.quality.offsamples = 0
@@ -106,8 +103,6 @@ class SimEnv(gym.Env):
         blank_cameras: tuple[str, ...] = (),
         episode_length: int | None = None,
     ):
-        from .tasks import get_task
-
         super().__init__()
         self.spec_task = get_task(task)
         self.task = self.spec_task.name
@@ -131,8 +126,6 @@ class SimEnv(gym.Env):
                 "agent_pos": spaces.Box(-10.0, 10.0, (STATE_DIM,), np.float64),
             }
         )
-        from .control import ACTION_DIM
-
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.model = None  # built on first reset (MuJoCo and the renderer are loaded then)
         self.steps, self.seed_used, self._plan, self._last_success = 0, None, None, False
@@ -140,9 +133,6 @@ class SimEnv(gym.Env):
     # -- building -------------------------------------------------------------------------------
     def _build(self) -> None:
         mujoco = _mujoco()
-        from .control import OSC
-        from .scene import ARM_JOINTS, INIT_QPOS, check_headless_rendering
-
         check_headless_rendering(mujoco)
         model = task_model(self.spec_task)
         try:
@@ -201,8 +191,6 @@ class SimEnv(gym.Env):
 
     def _physics(self, count: int, hooks: bool = True) -> None:
         """`count` physics steps: torques every TORQUE_HOLD steps, then the task's `on_substeps`."""
-        from .control import TORQUE_HOLD
-
         mujoco = _mujoco()
         m, d, osc = self.model, self.data, self.osc
         for _ in range(count // TORQUE_HOLD):

@@ -24,8 +24,9 @@ from lerobot.sim.integrations.utils import canonical_observation
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from ..lerobot_envs import register_integration
+from . import SimSuite
 from .control import ACTION_DIM  # neither module imports MuJoCo
-from .env import STATE_DIM, check_image_size, settings
+from .env import STATE_DIM, SimEnv, check_image_size, settings
 
 
 @EnvConfig.register_subclass("retovla_sim")
@@ -51,8 +52,6 @@ class SimEnvConfig(EnvConfig):
             self.features_map[f"pixels/{cam}"] = f"{OBS_IMAGES}.{cam}"
 
     def _suite(self):
-        from . import SimSuite
-
         selection = "" if self.task in ("", "all") else self.task
         return SimSuite(selection, {"cameras": self.cameras, "episode_length": self.episode_length})
 
@@ -72,8 +71,6 @@ class SimEnvConfig(EnvConfig):
 
 def env_fns(task: str, n_envs: int, envs: dict[str, dict[int, dict]]) -> dict[str, dict[int, list]]:
     """LeRobot's integration entry: `n_envs` `SimEnv` factories of every (group, task id) of `envs`."""
-    from .env import SimEnv
-
     return {
         group: {int(t): [partial(SimEnv, **kwargs)] * n_envs for t, kwargs in ids.items()}
         for group, ids in envs.items()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -46,7 +47,7 @@ def mujoco_module():
     """MuJoCo, rendering headless through EGL unless MUJOCO_GL says otherwise. MUJOCO_GL is read when MuJoCo
     is first imported, so nothing in this folder imports MuJoCo at module level: everything calls this."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import mujoco
+    import mujoco  # only after MUJOCO_GL is set (see above)
 
     return mujoco
 
@@ -125,10 +126,9 @@ WRIST_CAMERA = '<camera name="wrist" mode="fixed" pos="-0.065 0 0.065" xyaxes="0
 @functools.cache
 def robot_xml() -> str:
     """robosuite's Panda with its mount and gripper, merged into robosuite's base world, placed at ROBOT_X."""
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        # robosuite (and MuJoCo, through it): loaded when the scene is first composed
         from robosuite.models import MujocoWorldBase
         from robosuite.models.grippers import PandaGripper
         from robosuite.models.mounts import mount_factory

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, Suite, episode, names
+from .task import make_toy_dataset, rollout_success
 
 #: Episode i of an evaluation starts from seed EVAL_SEED_BASE + i (validation: VALIDATION_SEED_BASE + i);
 #: training data uses seed 0.
@@ -44,8 +45,6 @@ class ToySuite(Suite):
         return ["toy"]
 
     def build_data(self, root: Path, data: DataBudget) -> dict:
-        from .task import make_toy_dataset
-
         started = time.perf_counter()
         frames, cameras = self.options.frames, self.options.cameras
         make_toy_dataset(root, data.episodes_per_task, frames, data.image_size, cameras, action_noise=data.action_noise)
@@ -55,9 +54,7 @@ class ToySuite(Suite):
 
     def rollouts(self, policy, preprocessor, postprocessor, batch: Batch, run: EvalRun) -> list[dict]:
         """The batch's episodes one after another (seeds start, start + 1, ...), the action queue reset between."""
-        import torch
-
-        from .task import rollout_success
+        import torch  # torch: loaded when a rollout runs
 
         def act(obs):
             with torch.no_grad():

@@ -70,7 +70,7 @@ def make_toy_dataset(
     The recorded action is the expert's; the executed one adds N(0, action_noise) so that the data
     also covers states off the expert's path (DART-style).
     """
-    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets import LeRobotDataset  # heavy (LeRobot's datasets): loaded when data is written
 
     rng = np.random.default_rng(seed)
     ds = LeRobotDataset.create(
@@ -111,7 +111,7 @@ def rollout_success(
     LeRobot's processors expect it. Success: the hand ends within `tolerance` of the target.
     `seed` must differ from the training seed, so that no start is shared with the training data.
     """
-    import torch
+    import torch  # torch: loaded when a rollout runs
     from tqdm import tqdm
 
     rng = np.random.default_rng(seed)

@@ -111,7 +111,7 @@ class PickPlaceExpert(Skill):
         hand itself (0.1 m either side along the fingers, 0.03 m across; the palm's underside is about
         5 cm above the fingertips, so a hit above `point` + 4 cm blocks).
         """
-        import mujoco
+        import mujoco  # MuJoCo: loaded with the simulator the expert drives
 
         model, data = self.env.sim.model._model, self.env.sim.data._data
         along = np.array([np.cos(finger_angle), np.sin(finger_angle), 0.0])
@@ -335,7 +335,7 @@ class PickPlaceExpert(Skill):
         front part under the drawer above it, a partly opened top drawer (`_drawer_for`) the part out of the
         cabinet. (A 9 x 9 grid from the region's top, 10 cm above the top drawer, counted points under the
         cabinet's top as open and misplaced goal/3's bowl by 2 cm.)"""
-        import mujoco
+        import mujoco  # MuJoCo: loaded with the simulator the expert drives
 
         model, data = self.env.sim.model._model, self.env.sim.data._data
         geom, free = np.zeros(1, dtype=np.int32), []

@@ -33,7 +33,7 @@ def _under_a_roof(env, region: str) -> bool:
     """A ray straight up from the region's centre meets its own fixture within 0.3 m (a microwave's
     inside, not a basket's or a caddy's): the pick-and-place expert, which lowers objects from above,
     can not get there."""
-    import mujoco
+    import mujoco  # MuJoCo: loaded with the simulator the expert drives
 
     site = env.object_sites_dict[region]
     parent = getattr(site, "parent_name", None)
@@ -79,7 +79,7 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
     something in it), else UnsupportedTaskError naming why. `goals`: all of the task's, so that objects
     going on one region get places side by side."""
-    import mujoco
+    import mujoco  # MuJoCo: loaded with the simulator the expert drives
 
     if goal.relation in ("on", "in"):
         before: list[Skill] = []

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import TABLE_Z
+from ..scene import TABLE_Z, mujoco_module
 from ..task import CLOSED, OPEN, Task, body_yaw, document, fmt, hold, move, sample_apart, set_free_pose, table_height
 
 MIRROR_X, MIRROR_HALF = 0.15, (0.1, 0.15, 0.005)  # centre x; half height (z), width (y), thickness (x)
@@ -102,8 +102,6 @@ def eraser_view(env, camera: str = "wrist") -> tuple[np.ndarray, np.ndarray]:
     """Where the eraser shows in `camera`'s image now, from the renderer: (direct, in_mirror), boolean masks of
     the pixels that change when the eraser is drawn rather than hidden (alpha 0), with MuJoCo's reflections off
     (the direct view) and on (what the policy gets). The env's settings are restored afterwards."""
-    from ..scene import mujoco_module
-
     flags, flag = env._renderer.scene.flags, mujoco_module().mjtRndFlag.mjRND_REFLECTION
     rgba = env.model.geom_rgba[env.model.geom("eraser").id]  # a view: setting it hides the eraser
     alpha, on = float(rgba[3]), flags[flag]
