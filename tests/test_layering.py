@@ -1,20 +1,30 @@
-"""The import graph of the toolkit and the plugin, read from the source (`ast`, nothing imported): no circle.
+"""The layering of docs/architecture.md, read from the source (`ast`, nothing imported): who may import whom,
+no import circle, and a reason beside every import made inside a function.
 
-Two graphs over the modules of `src/retovla` and `src/lerobot_policy_retovla`: the imports a module runs when it
-is loaded (module level), and those plus the ones inside functions and under `TYPE_CHECKING`. The first must have
-no cycle, or importing one module of it fails depending on which is imported first; the second must have none
-either, so that no circle is hidden by moving one of its imports into a function. Importing `a.b.c` loads `a`
-and `a.b` first, so an import of a module also counts as one of the packages above it (other than its own).
-Imports by name (`importlib`: the suite registry's `suite_class`, `lerobot_envs.register_env_types`) are not seen.
+Two graphs over the modules of `src/retovla`, `src/lerobot_policy_retovla` and the env plugin
+`packages/lerobot_env_retovla`: the imports a module runs when it is loaded (module level), and those plus the
+ones inside functions and under `TYPE_CHECKING`. The first must have no cycle, or importing one module of it
+fails depending on which is imported first; the second must have none either, so that no circle is hidden by
+moving one of its imports into a function. Importing `a.b.c` loads `a` and `a.b` first, so an import of a module
+also counts as one of the packages above it (other than its own). Imports by name (`importlib`: the suite
+registry's `suite_class`, `lerobot_envs.register_env_types`) are not seen. The second graph, every import
+counted, must also keep the layers' contract (`LAYERS`, `MAY_IMPORT`).
 """
 
 from __future__ import annotations
 
 import ast
+import functools
+import io
+import subprocess
+import sys
+import tokenize
 from pathlib import Path
 
-SRC = Path(__file__).resolve().parents[1] / "src"
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / "src"
 PACKAGES = ("retovla", "lerobot_policy_retovla")
+ENV_SRC, ENV_PACKAGES = ROOT / "packages" / "lerobot_env_retovla" / "src", ("lerobot_env_retovla",)
 
 
 def module_files(src: Path = SRC, packages: tuple[str, ...] = PACKAGES) -> dict[str, Path]:
@@ -135,6 +145,227 @@ def _message(found: list[list[str]]) -> str:
     return "import circles: " + "; ".join(" -> ".join(c) for c in found)
 
 
+def all_modules() -> dict[str, Path]:
+    """The toolkit's, the policy plugin's and the env plugin's modules."""
+    return module_files() | module_files(ENV_SRC, ENV_PACKAGES)
+
+
+@functools.cache
+def project_graph(module_level_only: bool) -> dict[str, set[str]]:
+    """`import_graph` of `all_modules()` (read once per test session)."""
+    return import_graph(all_modules(), module_level_only)
+
+
+# ---------------------------------------------------------------------------------------------- the layers
+#: Each module's layer: the first entry whose name is the module or a package above it (docs/architecture.md).
+LAYERS: dict[str, str] = {
+    "lerobot_policy_retovla": "plugin",  # the policy: LeRobot, torch, transformers; never the toolkit
+    "lerobot_env_retovla": "env plugin",  # LeRobot's env types: registration only
+    "retovla.cli": "cli",
+    "retovla.experiment": "job",
+    "retovla.report": "report",
+    "retovla.pairs": "report",
+    "retovla.analysis": "analysis",
+    "retovla.serving": "serving",
+    "retovla.export": "export",
+    "retovla.suites": "suites",
+    "retovla.stats": "base",
+    "retovla.compare": "base",
+    "retovla.machine": "base",
+    "retovla.page": "base",
+    "retovla.register_noise": "base",
+    "retovla": "runtime",  # evaluation, parallel, arms, checkpoints, records, recipe, training, frame_cache, ...
+}
+#: The layers each layer may import besides its own (modules of this project only; LeRobot and the rest are free).
+MAY_IMPORT: dict[str, set[str]] = {
+    "plugin": set(),
+    "base": set(),
+    "suites": {"base", "plugin"},
+    "env plugin": {"suites"},
+    "runtime": {"suites", "base", "plugin"},
+    "analysis": {"runtime", "suites", "base", "plugin"},
+    "serving": {"runtime", "base", "plugin"},
+    "export": {"runtime", "base", "plugin"},
+    "report": {"runtime", "suites", "base", "plugin"},
+    "job": {"report", "runtime", "suites", "base", "plugin"},
+    "cli": {"job", "report", "analysis", "serving", "export", "runtime", "suites", "base", "plugin"},
+}
+#: The toolkit's root package: empty, loaded with any of its modules (so it is no layer's import).
+ROOT_PACKAGE = "retovla"
+#: The suites' shared modules (the contract, the registry, what every suite uses): they never name a suite.
+SUITES_CORE = ("retovla.suites", "retovla.suites.base", "retovla.suites.rollout", "retovla.suites.demos")
+SUITES_CORE += ("retovla.suites.expert", "retovla.suites.lerobot_envs")
+
+
+def layer(module: str) -> str:
+    name = module
+    while name not in LAYERS:
+        name = name.rpartition(".")[0]
+        assert name, f"{module} is in no layer: add it to LAYERS (and to docs/architecture.md)"
+    return LAYERS[name]
+
+
+def suite_folder(module: str) -> str | None:
+    """The suite a module of `retovla.suites` belongs to (`retovla.suites.libero` for its modules), or None."""
+    parts = module.split(".")
+    if module in SUITES_CORE or parts[:2] != ["retovla", "suites"]:
+        return None
+    return ".".join(parts[:3])
+
+
+def test_every_layer_imports_only_the_layers_below_it():
+    graph = project_graph(module_level_only=False)
+    assert set(MAY_IMPORT) == set(LAYERS.values())
+    assert not graph[ROOT_PACKAGE], "src/retovla/__init__.py imports nothing: every command loads it"
+    wrong = sorted(
+        f"{a} ({layer(a)}) imports {b} ({layer(b)})"
+        for a, needed in graph.items()
+        for b in needed - {ROOT_PACKAGE}
+        if layer(b) != layer(a) and layer(b) not in MAY_IMPORT[layer(a)]
+    )
+    assert not wrong, "imports against docs/architecture.md's layers:\n" + "\n".join(wrong)
+
+
+def test_the_plugin_never_imports_the_toolkit_and_the_env_plugin_only_its_registration():
+    graph = project_graph(module_level_only=False)
+    plugin = {b for a, needed in graph.items() if layer(a) == "plugin" for b in needed}
+    assert all(b.startswith("lerobot_policy_retovla") for b in plugin), plugin
+    env = {b for a, needed in graph.items() if layer(a) == "env plugin" for b in needed}
+    assert env <= {ROOT_PACKAGE, "retovla.suites", "retovla.suites.lerobot_envs"}, env
+
+
+def test_a_suite_is_its_own_folder():
+    """The suites' shared modules name no suite (the registry imports them by name), and no suite imports
+    another: a suite is added or removed with its folder and its line in `SUITES`."""
+    graph = project_graph(module_level_only=False)
+    wrong = sorted(
+        f"{a} imports {b}"
+        for a, needed in graph.items()
+        if a.startswith("retovla.suites")
+        for b in needed
+        if suite_folder(b) is not None and suite_folder(b) != suite_folder(a)
+    )
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_contract_catches_a_wrong_import(tmp_path):
+    """A suite that imports the job, the plugin importing the toolkit: both are found."""
+    for package, text in {"retovla": "", "lerobot_policy_retovla": "from retovla.suites import x\n"}.items():
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "__init__.py").write_text(text)
+    (tmp_path / "retovla" / "experiment.py").write_text("")
+    (tmp_path / "retovla" / "suites").mkdir()
+    (tmp_path / "retovla" / "suites" / "__init__.py").write_text("def f():\n    from .. import experiment\n")
+    graph = import_graph(module_files(tmp_path, PACKAGES), module_level_only=False)
+    found = {
+        (a, b)
+        for a, needed in graph.items()
+        for b in needed - {ROOT_PACKAGE}
+        if layer(b) not in MAY_IMPORT[layer(a)] | {layer(a)}
+    }
+    assert found == {("retovla.suites", "retovla.experiment"), ("lerobot_policy_retovla", "retovla.suites")}
+
+
+# ----------------------------------------------------------------------------- imports inside functions
+def deferred_imports(path: Path) -> list[dict]:
+    """Every import inside a function of `path`: its line, the modules it names, and whether it says why it is
+    there, in a comment on its lines, on the line above, or on another line of the run of imports it is part
+    of; a later import of a package that one of its function's imports above it explained counts as explained."""
+    text = path.read_text()
+    comments = {t.start[0] for t in tokenize.generate_tokens(io.StringIO(text).readline) if t.type == tokenize.COMMENT}
+    lines = text.splitlines()
+    found = []
+
+    def names(node) -> list[str]:
+        if isinstance(node, ast.Import):
+            return [a.name for a in node.names]
+        return ["." * node.level + (node.module or "")]
+
+    def visit_function(function) -> None:
+        explained: set[str] = set()
+        imports = [n for n in ast.walk(function) if isinstance(n, ast.Import | ast.ImportFrom)]
+        runs: list[list] = []  # consecutive imports (blank lines between them allowed)
+        for node in sorted(imports, key=lambda n: n.lineno):
+            previous = runs[-1][-1] if runs else None
+            between = lines[previous.end_lineno : node.lineno - 1] if previous else ["x"]
+            if previous is not None and all(not s.strip() or s.strip().startswith("#") for s in between):
+                runs[-1].append(node)
+            else:
+                runs.append([node])
+        for run in runs:
+            span = range(run[0].lineno - 1, run[-1].end_lineno + 1)
+            said = any(i in comments for i in span)
+            for node in run:
+                tops = {n.lstrip(".").split(".")[0] or "." for n in names(node)}
+                ok = said or tops <= explained
+                found.append({"line": node.lineno, "names": names(node), "explained": ok})
+                if ok:
+                    explained |= tops
+
+    def visit(node, inside: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef) and not inside:
+                visit_function(child)
+                visit(child, True)  # nested functions are part of the outer one's walk
+            else:
+                visit(child, inside)
+
+    visit(ast.parse(text), False)
+    return found
+
+
+def module_level_imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            names.add("." * node.level + (node.module or ""))
+    return names
+
+
+def test_imports_inside_functions_are_heavy_and_say_why():
+    """An import is made inside a function only for a heavy package (torch, LeRobot, a simulator, scipy,
+    matplotlib, ...) or one that must wait (hf-libero after its config, MuJoCo after MUJOCO_GL), and a comment
+    says which: never for the standard library, never for what the module imports at module level anyway."""
+    problems = []
+    for path in sorted(all_modules().values()):
+        top = module_level_imports(path)
+        for found in deferred_imports(path):
+            where = f"{path.relative_to(ROOT)}:{found['line']} {', '.join(found['names'])}"
+            if not found["explained"]:
+                problems.append(f"{where}: no comment says why it is imported inside the function")
+            stdlib = [n for n in found["names"] if n.split(".")[0] in sys.stdlib_module_names]
+            if stdlib:
+                problems.append(f"{where}: the standard library is never heavy; import it at module level")
+            if set(found["names"]) & top:
+                problems.append(f"{where}: the module imports it at module level already")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_parser_loads_no_heavy_package():
+    """What the deferred imports are for: `retovla --help` (every command builds the whole parser) loads none of
+    torch, LeRobot, transformers, scipy or matplotlib (tests/test_env_types.py: the env plugin, no simulator)."""
+    code = (
+        "import sys\nfrom retovla.cli import build_parser\nbuild_parser()\n"
+        "print(sorted(m for m in ('torch', 'lerobot', 'transformers', 'scipy', 'matplotlib') if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
+
+
+def test_a_deferred_import_without_a_reason_is_found(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text(
+        "import json\n\n\ndef f():\n    import torch  # heavy\n\n    import torch.nn\n    x = 1\n"
+        "    import numpy\n\n\ndef g():\n    # scipy: loaded on use\n    from scipy import stats\n"
+        "    from scipy import optimize\n    import json\n"
+    )
+    found = {f["line"]: f["explained"] for f in deferred_imports(path)}
+    assert found == {5: True, 7: True, 9: False, 14: True, 15: True, 16: True}
+    assert module_level_imports(path) == {"json"}
+
+
 def test_the_graph_sees_the_packages_and_their_imports():
     modules = module_files()
     graph = import_graph(modules, module_level_only=False)
@@ -145,12 +376,12 @@ def test_the_graph_sees_the_packages_and_their_imports():
 
 
 def test_no_import_circle_among_the_imports_a_module_runs_when_loaded():
-    found = cycles(import_graph(module_files(), module_level_only=True))
+    found = cycles(project_graph(module_level_only=True))
     assert not found, _message(found)
 
 
 def test_no_import_circle_hidden_inside_functions():
-    found = cycles(import_graph(module_files(), module_level_only=False))
+    found = cycles(project_graph(module_level_only=False))
     assert not found, _message(found)
 
 
