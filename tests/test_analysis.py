@@ -449,7 +449,7 @@ def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
     assert "Per flow step, ΔM_img (renormalised) over the layer average: t = 1: " in text
     step_rows = [line for line in text.splitlines() if line.startswith(("| 0 | 1 |", "| 1 | 0.667 |", "| 2 | 0.333 |"))]
     assert len(step_rows) == 6  # a row per step in the mass table and in the Delta A table
-    assert "Which supports the paper's reading" in text
+    assert "Does ΔM_img support the paper's reading?" in text
     assert "Renormalised ΔM_img" in text and f"the {ACTION_DIM} action dimensions" in text
     # register_layers "last": the reading judges layer 3 on its own episode test, beside layer 1 without registers
     assert set(result["per_frame_layers"]) == {1, 3} and set(c["renorm"]["layer_tests"]) == {1, 3}

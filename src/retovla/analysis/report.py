@@ -171,7 +171,7 @@ def _layers(renorm: dict) -> dict[str, float]:
 def _overall_sentence(c: dict) -> str:
     """The layer average's raw and renormalised Delta M_img on the episode test, and why the raw one is not enough."""
     return (
-        f"**Which supports the paper's reading.** Over the layer average the raw ΔM_img is {SAID[_direction(c)]} "
+        f"**Does ΔM_img support the paper's reading?** Over the layer average the raw ΔM_img is {SAID[_direction(c)]} "
         f"and the renormalised one is {SAID[_direction(c['renorm'])]} (per-episode Wilcoxon, α = 0.05). The raw "
         "ΔM_img cannot tell the reading from the softmax: K register keys joining the softmax scale every other "
         "weight by (1 - M_reg), so a raw ΔM_img of M_img(baseline) x M_reg comes with no change in how the expert "
