@@ -53,6 +53,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--horizons", default=None, help="n_action_steps values to evaluate, e.g. 5,1,10 (default: the preset's)"
     )
+    p.add_argument(
+        "--vlm",
+        default=None,
+        metavar="DIR",
+        help="a VLM folder to start from (`retovla pretrain-vlm`), load_vlm_weights=true (default: the tiny VLM)",
+    )
     p.add_argument("--out", help="the probe's folder (finished phases in it are reused)")
     p.add_argument("--table", nargs="+", metavar="FOLDER", help="print the map of these finished probes instead")
     p.add_argument("--record", default=None, help="with --table: write its rows as JSONL to this file")
@@ -68,7 +74,7 @@ def settings(args: argparse.Namespace):
 
     given = {"episodes_per_task": args.episodes, "steps": args.steps, "image_size": args.image_size}
     given |= {"eval_episodes": args.eval_episodes, "action_noise": args.action_noise}
-    given |= {"eval_workers": args.eval_workers}
+    given |= {"eval_workers": args.eval_workers, "vlm": args.vlm}
     if args.option:
         given["suite_options"] = PRESETS[args.preset].get("suite_options", {}) | parse_options(args.option)
     overrides = {key: value for key, value in given.items() if value is not None}
@@ -92,7 +98,6 @@ def eval_path(out: Path, split: str, step: int | None, horizon: int, default_hor
 
 
 def probe(args: argparse.Namespace) -> list[dict]:
-    from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
     from retovla import machine
     from retovla.evaluation import summarize_tasks
     from retovla.experiment import build_data, evaluate_run, train
@@ -102,7 +107,7 @@ def probe(args: argparse.Namespace) -> list[dict]:
     suite = s.make_suite()
     data = build_data(s, suite, out)
     seconds = {"data": json.loads((data / GENERATION_FILE).read_text())["seconds"]}  # when each phase ran
-    record = train(s, suite, data, ensure_tiny_vlm("tiny"), 0, 0, out)  # training seed 0, K = 0
+    record = train(s, suite, data, s.vlm_folder(), 0, 0, out)  # training seed 0, K = 0
     seconds["training"] = record["seconds"]
     saved = {int(step): model for step, model in record["saved"].items()}
     last, middle = max(saved), sorted(saved)[max(0, len(saved) // 2 - 1)]
@@ -133,6 +138,8 @@ def probe(args: argparse.Namespace) -> list[dict]:
     budget = {"demos_per_task": s.episodes_per_task, "action_noise": s.action_noise, "steps": s.steps}
     budget |= {"image_size": s.image_size, "batch_size": s.batch_size, "suite_options": s.suite_options}
     budget |= {"eval_batch_size": args.batch_size}
+    if s.vlm is not None:  # only then: the probes of before keep their budget
+        budget["vlm"] = str(s.vlm_folder())
     summary = {"name": out.name, "budget": budget, "rows": rows, "seconds": seconds, "machine": machine.describe()}
     (out / "probe.json").write_text(json.dumps(summary, indent=2))
     return rows

@@ -8,7 +8,10 @@ The rule: tiny VLMs live at `$RETOVLA_HOME/tiny-vlm/<preset>` (RETOVLA_HOME defa
 `~/.cache/retovla`). When a recorded path of that shape (`.../tiny-vlm/<preset>`) does not exist,
 it is resolved to this machine's stable place and rebuilt there if missing. The build is
 deterministic (config and tokenizer; the policy's own weights replace the VLM's), so the checkpoint
-behaves identically. Any other missing path is left to `transformers`, which reports it.
+behaves identically. Any other missing absolute path (a VLM folder of one's own, such as the tiny VLM
+pretrained by `retovla pretrain-vlm`) is an error that names the fix: the checkpoint carries the VLM's weights
+but needs the folder's config and tokenizer (and, with `load_vlm_weights=true`, LeRobot reads its weights first).
+Other names (hub repo ids, relative paths) are left to `transformers`.
 """
 
 from __future__ import annotations
@@ -50,6 +53,18 @@ def resolve_vlm_name(name: str) -> str:
     from .tiny_vlm import PRESETS
 
     path = Path(name)
-    if path.exists() or path.parent.name != TINY_DIR or path.name not in PRESETS:
+    if path.exists():
         return name
-    return str(ensure_tiny_vlm(path.name))
+    if path.parent.name == TINY_DIR and path.name in PRESETS:
+        return str(ensure_tiny_vlm(path.name))
+    if path.is_absolute():
+        raise FileNotFoundError(
+            f"The VLM folder {name} (vlm_model_name) is not on this machine. A policy checkpoint carries the VLM's "
+            "weights but loads its config and tokenizer (and, with load_vlm_weights=true, first its weights) from "
+            "that folder. Copy the folder to this path; or make it again here (a pretrained tiny VLM: the command in "
+            "its record retovla_vlm_pretrain.json, `retovla pretrain-vlm ... --out <folder>`); or point "
+            "vlm_model_name in the checkpoint's config.json and tokenizer_name in its policy_preprocessor.json at a "
+            "folder with the same config and tokenizer (for a pretrained tiny VLM its base, `retovla tiny-vlm` "
+            "prints where: the checkpoint's own VLM weights replace the folder's)."
+        )
+    return name

@@ -139,6 +139,7 @@ def _run(args: argparse.Namespace) -> None:
             "gpus": args.gpus,
             "train_threads": args.train_threads,
             "video_pairs": args.video_pairs,
+            "vlm": args.vlm,
         }.items()
         if value is not None
     }
@@ -162,6 +163,21 @@ def _run(args: argparse.Namespace) -> None:
     report = run_experiment(settings, args.out, fresh=args.fresh, command=command)
     print(report.read_text())
     print(f"report: {report}")
+
+
+def _pretrain_vlm(args: argparse.Namespace) -> None:
+    from .vlm_pretrain import PretrainSettings, pretrain_vlm
+
+    fields = {f.name for f in dataclasses.fields(PretrainSettings)}
+    settings = PretrainSettings(**{k: v for k, v in vars(args).items() if k in fields and v is not None})
+    record = pretrain_vlm(settings, args.out)
+    before, after = record["before"]["heldout"], record["after"]["heldout"]
+    shuffled = record["after"]["heldout_shuffled_images"]
+    print(
+        f"held-out caption loss {before['loss']:.3f} -> {after['loss']:.3f} nats/token (shuffled images "
+        f"{shuffled['loss']:.3f}), token accuracy {before['token_accuracy']:.1%} -> {after['token_accuracy']:.1%}"
+    )
+    print(f"VLM folder: {Path(args.out).resolve()} (retovla run --vlm {args.out})")
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -333,8 +349,65 @@ def _add_run(sub) -> None:
         help="per task, up to N discordant and N concordant test pairs re-run on video after the evaluations and "
         "shown side by side in OUT/report/report.html (default: 2; 0: none)",
     )
+    p.add_argument(
+        "--vlm",
+        default=None,
+        metavar="DIR",
+        help="a VLM folder both policies start from, with load_vlm_weights=true (LeRobot loads it in bfloat16): "
+        "e.g. the tiny VLM pretrained on the suite's frames by `retovla pretrain-vlm` (default: the tiny VLM, "
+        "random weights)",
+    )
     p.add_argument("--fresh", action="store_true", help="redo every phase instead of reusing finished ones")
     p.set_defaults(func=_run)
+
+
+def _add_pretrain_vlm(sub) -> None:
+    from .vlm_pretrain import PretrainSettings
+
+    d = PretrainSettings()
+    p = sub.add_parser(
+        "pretrain-vlm",
+        help="pretrain the tiny VLM on the sim suite's own frames, captioned from simulator state",
+        description="Render frames of the sim suite's tasks (starts of their own: no demonstration, validation or test "
+        "start; the start and frames part-way through the scripted expert's episode), caption each from simulator "
+        "state ('the red cube is at the front left, right of the pallet. ...'), and train the tiny VLM (from its "
+        "own weights) with the causal-LM loss on the caption tokens, the images and the task's instruction as the "
+        "prompt. Writes OUT as a VLM folder (config, model.safetensors, processor and tokenizer) with "
+        "retovla_vlm_pretrain.json: held-out caption loss and token accuracy before and after, and with each "
+        "caption shown another frame's images (lower with the right images only if the model reads them). "
+        "Then `retovla run --vlm OUT` (or benchmarks/baseline_probe.py --vlm OUT) starts both policies from it. "
+        "Every choice is ours: src/retovla/vlm_pretrain.py, docs/sim.md.",
+    )
+    p.add_argument("--suite", default=d.suite, help="sim, or sim:<task>,<task> (default: sim, all five tasks)")
+    p.add_argument("--frames", type=int, default=None, help=f"training frames over all tasks (default {d.frames})")
+    p.add_argument(
+        "--heldout-frames",
+        type=int,
+        default=None,
+        help=f"held-out frames, seeds of their own (default {d.heldout_frames})",
+    )
+    p.add_argument(
+        "--frames-per-episode",
+        type=int,
+        default=None,
+        help=f"frames per expert episode: its start and the rest part-way through (default {d.frames_per_episode})",
+    )
+    p.add_argument(
+        "--max-expert-steps",
+        type=int,
+        default=None,
+        help=f"the latest control step a part-way frame is taken at (default {d.max_expert_steps})",
+    )
+    p.add_argument("--image-size", type=int, default=None, help=f"px, the policy's image size (default {d.image_size})")
+    p.add_argument("--steps", type=int, default=None, help=f"AdamW steps (default {d.steps})")
+    p.add_argument("--batch-size", type=int, default=None, help=f"frames per step (default {d.batch_size})")
+    p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default {d.lr})")
+    p.add_argument("--weight-decay", type=float, default=None, help=f"AdamW weight decay (default {d.weight_decay})")
+    p.add_argument("--seed", type=int, default=None, help=f"seed of the batches' order (default {d.seed})")
+    p.add_argument("--threads", type=int, default=None, help=f"torch threads, 0: torch's default (default {d.threads})")
+    p.add_argument("--base", default=None, help=f"tiny VLM preset the weights start from (default {d.base})")
+    p.add_argument("--out", required=True, help="the VLM folder to write")
+    p.set_defaults(func=_pretrain_vlm)
 
 
 def _add_demo(sub) -> None:
@@ -599,6 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     _add_tiny_vlm(sub)
+    _add_pretrain_vlm(sub)
     _add_run(sub)
     _add_demo(sub)
     _add_generate(sub)

@@ -89,6 +89,18 @@ class ExperimentSettings:
     # per task, the test pairs (SmolVLA and each RetoVLA arm from one start) shown on video in report.html: up to
     # this many discordant and as many concordant ones, re-run with videos after the evaluations (0: none)
     video_pairs: int = 2
+    # a VLM folder both arms start from (`retovla pretrain-vlm`: the tiny VLM pretrained on the suite's own frames),
+    # with load_vlm_weights=true; None: the tiny VLM's folder, its random weights (load_vlm_weights=false)
+    vlm: str | None = None
+
+    def vlm_folder(self) -> Path:
+        """The VLM folder the policies are built on: `vlm` checked (`vlm_pretrain.check_vlm_folder`), or the tiny
+        VLM at its stable place (built if missing)."""
+        if self.vlm is None:
+            return ensure_tiny_vlm("tiny")
+        from .vlm_pretrain import check_vlm_folder
+
+        return check_vlm_folder(self.vlm)
 
     def make_suite(self) -> Suite:
         return get_suite(self.suite, self.suite_options, self.tasks)
@@ -280,6 +292,9 @@ def policy_fields(s: ExperimentSettings, vlm: Path, k: int, gate: str = DEFAULT_
         "scheduler_warmup_steps": max(1, s.steps // 20),
         "scheduler_decay_steps": s.steps,
         **TINY_POLICY_DEFAULTS,
+        # a pretrained VLM (`vlm`): LeRobot loads its weights (in bfloat16, as for SmolVLM2); only then, so the runs
+        # of before keep their command lines
+        **({"load_vlm_weights": True} if s.vlm is not None else {}),
         "device": s.device,
         **s.policy_extra,
         **({"register_gate": gate} if gate != DEFAULT_GATE else {}),
@@ -487,7 +502,7 @@ def run_experiment(s: ExperimentSettings, out: str | Path, fresh: bool = False, 
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     suite, arms = s.make_suite(), s.arms()
-    vlm = ensure_tiny_vlm("tiny")
+    vlm = s.vlm_folder()
     data = build_data(s, suite, out, fresh)
     plan = [(seed, arm) for seed in s.seeds for arm in arms]
     with ThreadPoolExecutor(max_workers=s.concurrent_training()) as pool:  # each thread waits on a lerobot-train

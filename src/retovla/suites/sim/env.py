@@ -15,7 +15,9 @@ module sets nothing), fast settings: no shadows, no multisampling, the robot dra
 meshes (`scene.py`), reflections only where the task has a mirror.
 
 Seeds: episode i of the training data starts from seed TRAIN_SEED_BASE + i, validation episodes from
-VALIDATION_SEED_BASE + i, held-out test episodes from EVAL_SEED_BASE + i; the ranges never meet.
+VALIDATION_SEED_BASE + i, held-out test episodes from EVAL_SEED_BASE + i; the frames the VLM is pretrained on
+(`retovla.vlm_pretrain`) from PRETRAIN_SEED_BASE + i and its held-out frames from PRETRAIN_HELDOUT_SEED_BASE + i;
+the ranges never meet.
 """
 
 from __future__ import annotations
@@ -31,6 +33,12 @@ from .scene import CAMERAS, TIMESTEP
 TRAIN_SEED_BASE = 0
 VALIDATION_SEED_BASE = 500_000
 EVAL_SEED_BASE = 1_000_000
+#: The VLM's pretraining frames (`retovla.vlm_pretrain`): starts of their own, none a demonstration's, validation's
+#: or test's (the test starts would reach it after a million episodes), so a pretrained VLM has seen none of the
+#: starts a policy trains or is judged on; its held-out frames (the caption loss that says whether it learned to
+#: see) from another range again, PRETRAIN_HELDOUT_SEED_BASE + i (i < 500,000).
+PRETRAIN_SEED_BASE = 2_000_000
+PRETRAIN_HELDOUT_SEED_BASE = 2_500_000
 FPS = 20
 SUBSTEPS = round(1.0 / FPS / TIMESTEP)  # physics steps per control step
 SETTLE_STEPS = round(0.2 / TIMESTEP)  # physics steps the objects settle for after placement (0.2 s), the arm held
@@ -188,15 +196,20 @@ class SimEnv(gym.Env):
         return self._observation(), {"is_success": False}
 
     def step(self, action):
+        success = self.advance(action)
+        truncated = self.steps >= self._max_episode_steps
+        return self._observation(), float(success), success, truncated, {"is_success": success}
+
+    def advance(self, action) -> bool:
+        """One control step without rendering an observation (`step` is this and the observation); returns
+        whether the task has succeeded."""
         if self.model is None:
             raise RuntimeError("call reset() before step().")
         self.osc.set_action(np.asarray(action, dtype=np.float64))
         self._physics(SUBSTEPS)
         self.steps += 1
-        success = bool(self.spec_task.success(self))
-        self._last_success = success
-        truncated = self.steps >= self._max_episode_steps
-        return self._observation(), float(success), success, truncated, {"is_success": success}
+        self._last_success = bool(self.spec_task.success(self))
+        return self._last_success
 
     def _physics(self, count: int, hooks: bool = True) -> None:
         """`count` physics steps: torques every TORQUE_HOLD steps, then the task's `on_substeps`."""

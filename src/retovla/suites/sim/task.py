@@ -1,9 +1,10 @@
 """What a task is (`Task`), and the pieces tasks share: MJCF bodies, poses, contacts, expert moves.
 
 A task gives its objects (MJCF), places them from a seed's random generator, says from simulator state
-whether the episode has succeeded (`success`, with the numbers it decided on in `measure`), and scripts
-an expert from privileged state (`plan`: a generator of actions, see `move` and `hold`). The paper's
-Table I gives each task's instruction and cameras.
+whether the episode has succeeded (`success`, with the numbers it decided on in `measure`), scripts
+an expert from privileged state (`plan`: a generator of actions, see `move` and `hold`) and describes the
+scene in words from simulator state (`caption`, for pretraining the VLM: `retovla.vlm_pretrain`; the
+phrases and the grid below are ours). The paper's Table I gives each task's instruction and cameras.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class Task:
     episode_length: int = 300  # control steps (20 Hz) before an episode is cut
     reflections: bool = False  # render reflective materials (the mirror)
     objects: tuple[str, ...] = ()  # the bodies the hand picks up (the gate trace's gripper-object distance)
+    #: ((x_low, y_low), (x_high, y_high)), metres: the table area the captions' 3 x 3 grid divides (`where`)
+    area: tuple[tuple[float, float], tuple[float, float]] = ((-0.15, -0.2), (0.15, 0.2))
 
     def xml(self) -> str:
         """The task's objects: a `<mujoco>` document whose sections are merged into the scene."""
@@ -58,6 +61,11 @@ class Task:
 
     def plan(self, env: SimEnv) -> Iterator[np.ndarray]:
         """The scripted expert: a generator of actions that reads the simulator state as it goes."""
+        raise NotImplementedError
+
+    def caption(self, env: SimEnv) -> str:
+        """The scene in words, from simulator state: where the objects are, the gripper (`where`, `relation`,
+        `gripper_phrase`). Deterministic: the same state gives the same words."""
         raise NotImplementedError
 
 
@@ -215,3 +223,47 @@ def pick(env: SimEnv, name: str, grasp_height: float, yaw: float, lift_to: float
 def table_height(half_z: float) -> float:
     """The centre height of an object of half height `half_z` resting on the table."""
     return TABLE_Z + half_z
+
+
+# -- captions (the scene in words, from simulator state; ours) ------------------------------------------
+
+
+def where(xy, area) -> str:
+    """The cell of a 3 x 3 grid over `area` ((x_low, y_low), (x_high, y_high)) that the point `xy` lies in (points
+    outside fall in the nearest cell), seen from the robot (it faces +x, its left is +y; the top camera shows
+    the robot at the bottom, so its left is the image's left): "at the back left", "in the middle", "at the front"."""
+    (x_low, y_low), (x_high, y_high) = area
+    row = int(np.clip((xy[0] - x_low) / (x_high - x_low) * 3, 0, 2))  # 0 front (near the robot) .. 2 back
+    column = int(np.clip((xy[1] - y_low) / (y_high - y_low) * 3, 0, 2))  # 0 right .. 2 left
+    words = [("front", "", "back")[row], ("right", "", "left")[column]]
+    cell = " ".join(w for w in words if w)
+    return f"at the {cell}" if cell else "in the middle"
+
+
+def relation(xy, other_xy) -> str:
+    """Where `xy` is from `other_xy` along the axis they differ most in: "left of", "right of", "behind"
+    (further from the robot) or "in front of"."""
+    dx, dy = np.asarray(xy[:2], float) - np.asarray(other_xy[:2], float)
+    if abs(dy) >= abs(dx):
+        return "left of" if dy > 0 else "right of"
+    return "behind" if dx > 0 else "in front of"
+
+
+#: The gripper is "above" an object when its grip site is within this distance of the object's centre, horizontally.
+ABOVE = 0.04
+
+
+def gripper_phrase(env: SimEnv, names: dict[str, str], area) -> str:
+    """The gripper in words: what it holds (closed, touching one of the task's `objects`), else open or closed (its
+    command) and the object it is above (within ABOVE horizontally, nearest first; `names`: body -> its words) or
+    its grid cell over `area`."""
+    grip = env.osc.pos
+    state = "closed" if env.osc.grip > 0 else "open"
+    if state == "closed":
+        for body in env.spec_task.objects:
+            if body in names and env.touching_robot(body):
+                return f"the gripper holds {names[body]}."
+    near = sorted((float(np.linalg.norm(env.data.body(b).xpos[:2] - grip[:2])), b) for b in names)
+    if near and near[0][0] < ABOVE:
+        return f"the gripper is {state} above {names[near[0][1]]}."
+    return f"the gripper is {state} {where(grip, area)}."

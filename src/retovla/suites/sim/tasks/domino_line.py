@@ -15,6 +15,10 @@ Success (simulator state):
   - order: along the line the colours read red, orange, yellow, green (from either end), and the
     dominoes were first lifted off the table (2 cm above where they stood) in that order;
   - none touches the robot, all at rest.
+
+Caption (ours): per domino, red to green, whether it stands or lies and its cell on a 3 x 3 grid over the table's
+working area (x in [-0.17, 0.13], y in [-0.2, 0.2]: the near half where they start, the far half where the line
+goes); the gripper.
 """
 
 from __future__ import annotations
@@ -28,12 +32,14 @@ from ..task import (
     body_yaw,
     box_body,
     document,
+    gripper_phrase,
     hold,
     move,
     sample_apart,
     set_free_pose,
     table_height,
     tilt,
+    where,
 )
 
 HALF = (0.01, 0.025, 0.04)
@@ -69,6 +75,7 @@ class DominoLine(Task):
     cameras = ("top", "wrist")
     episode_length = 700
     objects = DOMINOES
+    area = ((-0.17, -0.2), (0.13, 0.2))
 
     def xml(self) -> str:
         return document(*(box_body(n, HALF, rgba) for n, rgba in zip(DOMINOES, COLOURS.values(), strict=True)))
@@ -116,6 +123,14 @@ class DominoLine(Task):
         faced = max(m["facing"]) <= FACING
         ordered = m["line_order"] in (list(DOMINOES), list(reversed(DOMINOES))) and m["lift_order"] == list(DOMINOES)
         return upright and straight and spaced and faced and ordered and not m["touching_robot"] and m["at_rest"]
+
+    def caption(self, env) -> str:
+        names = {n: f"the {n.removeprefix('domino_')} block" for n in DOMINOES}
+        parts = []
+        for name in DOMINOES:
+            pose = "stands" if tilt(env, name) < np.radians(30) else "lies"
+            parts.append(f"{names[name]} {pose} {where(env.data.body(name).xpos, self.area)}.")
+        return " ".join([*parts, gripper_phrase(env, names, self.area)])
 
     def plan(self, env):
         d = env.data

@@ -12,6 +12,9 @@ Success (simulator state):
     axis within 15 degrees of the vertical), not touching the robot, at rest;
   - the tower stands: every other block within 2 cm of where it settled at the start and tilted
     less than 15 degrees (a fallen or dragged tower fails).
+
+Caption (ours): the tower's cell on a 3 x 3 grid over its placement area; the blue block on top of the tower, or
+sticking out of its left, middle or right (seen from the robot), or where it is once out; the gripper.
 """
 
 from __future__ import annotations
@@ -19,7 +22,20 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import TABLE_Z
-from ..task import CLOSED, OPEN, Task, at_rest, document, fmt, hold, move, set_free_pose, tilt
+from ..task import (
+    CLOSED,
+    OPEN,
+    Task,
+    at_rest,
+    document,
+    fmt,
+    gripper_phrase,
+    hold,
+    move,
+    set_free_pose,
+    tilt,
+    where,
+)
 
 BLOCK_HALF = (0.05, 0.0163, 0.01)
 #: The blue block is 4 mm thinner: the layer above rests on its neighbours, so it is loose (the block a
@@ -50,6 +66,7 @@ class Jenga(Task):
     cameras = ("top", "wrist")
     episode_length = 300
     objects = ("blue_block",)  # the block pulled and placed (the tower's others are not picked up)
+    area = ((0.0, -0.1), (0.08, 0.1))
 
     def xml(self) -> str:
         wood = [_block(name, WOODS[i % 2]) for i, name in enumerate(WOOD_BLOCKS)]
@@ -102,6 +119,20 @@ class Jenga(Task):
         on_top = m["blue_from_axis"] <= NEAR_AXIS and abs(m["blue_above_top"] - BLUE_HALF[2]) <= HEIGHT_TOLERANCE
         standing = m["tower_moved"] <= DISPLACED and m["tower_tilt"] < TOPPLED
         return on_top and m["blue_tilt"] <= FLAT and standing and not m["touching_robot"] and m["at_rest"]
+
+    def caption(self, env) -> str:
+        blue = env.data.body("blue_block").xpos
+        offset = blue[:2] - self.center
+        lateral = float(offset @ np.array([-np.sin(self.yaw), np.cos(self.yaw)]))  # along the layer, + is left
+        if blue[2] > TABLE_Z + LAYERS * 2 * BLOCK_HALF[2] - 0.002:
+            block = "the blue block is on top of the tower."
+        elif np.linalg.norm(offset) < 0.12:
+            side = "the left" if lateral > SPACING / 2 else "the right" if lateral < -SPACING / 2 else "the middle"
+            block = f"the blue block sticks out of {side} of the tower."
+        else:
+            block = f"the blue block is out of the tower, {where(blue, self.area)}."
+        gripper = gripper_phrase(env, {"blue_block": "the blue block"}, self.area)
+        return f"the tower is {where(self.center, self.area)}. {block} {gripper}"
 
     def plan(self, env):
         d = env.data

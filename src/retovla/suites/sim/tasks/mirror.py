@@ -29,6 +29,9 @@ lies inside the eraser's box grown by the mark's radius and 2 mm is erased (it d
 images). Success: at least 80 % of the marks erased (5 of 6). The scripted expert (`plan`, ours, from
 privileged state): over the eraser, down, grasp 2 cm behind its centre, lift, then press its front face
 onto each mark left, lowest y first.
+
+Caption (ours): the eraser's cell on a 3 x 3 grid over its placement area (or that the gripper holds it), how many
+marks are left on the mirror, and the gripper.
 """
 
 from __future__ import annotations
@@ -36,7 +39,21 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import TABLE_Z
-from ..task import CLOSED, OPEN, Task, body_yaw, document, fmt, hold, move, sample_apart, set_free_pose, table_height
+from ..task import (
+    CLOSED,
+    OPEN,
+    Task,
+    body_yaw,
+    document,
+    fmt,
+    gripper_phrase,
+    hold,
+    move,
+    sample_apart,
+    set_free_pose,
+    table_height,
+    where,
+)
 
 MIRROR_X, MIRROR_HALF = 0.15, (0.1, 0.15, 0.005)  # centre x; half height (z), width (y), thickness (x)
 MIRROR_Z = TABLE_Z + 0.005 + MIRROR_HALF[0]  # centre height (it stands on a 5 mm foot)
@@ -146,6 +163,7 @@ class CleanMirror(Task):
     episode_length = 400
     objects = ("eraser",)
     reflections = True
+    area = (ERASER_LOW, ERASER_HIGH)
 
     def xml(self) -> str:
         assets = '<material name="mirror" rgba=".25 .27 .3 1" reflectance="0.9" specular="0.3" shininess="0.9"/>'
@@ -193,6 +211,17 @@ class CleanMirror(Task):
 
     def success(self, env) -> bool:
         return bool(self.erased.mean() >= NEEDED)
+
+    def caption(self, env) -> str:
+        left = int(MARKS - self.erased.sum())
+        marks = {0: "no marks are", 1: "1 mark is"}.get(left, f"{left} marks are")
+        gripper = gripper_phrase(env, {"eraser": "the eraser"}, self.area)
+        eraser = (
+            ""
+            if gripper.startswith("the gripper holds")
+            else f"the eraser is {where(env.data.body('eraser').xpos, self.area)}. "
+        )
+        return f"{eraser}{marks} on the mirror. {gripper}"
 
     def plan(self, env):
         d = env.data

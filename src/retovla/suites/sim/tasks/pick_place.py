@@ -7,6 +7,10 @@ with a yaw in [-45, 45] degrees.
 Success (simulator state): the cube's centre lies over the pallet's top, at least 1 cm inside its edge
 (in the pallet's frame); the cube rests on it (its centre 2 cm +- 1 cm above the top, a face up within
 10 degrees); it touches no part of the robot; it is at rest (< 5 cm/s, < 0.5 rad/s).
+
+Caption (ours): where the cube and the pallet are on a 3 x 3 grid over the placement area, where the cube is from
+the pallet (or that it is on it), and the gripper ("the red cube is at the front left, right of the pallet. the
+pallet is at the back. the gripper is open in the middle.").
 """
 
 from __future__ import annotations
@@ -24,13 +28,16 @@ from ..task import (
     document,
     face_up_tilt,
     fmt,
+    gripper_phrase,
     hold,
     move,
     pick,
+    relation,
     sample_apart,
     set_fixed_pos,
     set_free_pose,
     table_height,
+    where,
 )
 
 CUBE_HALF = 0.02
@@ -67,6 +74,7 @@ class PickPlace(Task):
     cameras = ("top", "side")
     episode_length = 200
     objects = ("cube",)
+    area = ((-0.12, -0.2), (0.12, 0.2))
 
     def xml(self) -> str:
         return document(box_body("cube", [CUBE_HALF] * 3, RED), pallet_body())
@@ -97,6 +105,15 @@ class PickPlace(Task):
     def success(self, env) -> bool:
         m = self.measure(env)
         return m["inside"] and m["resting"] and m["tilt"] <= UPRIGHT and not m["touching_robot"] and m["at_rest"]
+
+    def caption(self, env) -> str:
+        cube, m = env.data.body("cube").xpos, self.measure(env)
+        if m["inside"] and m["resting"]:
+            first = "the red cube is on the pallet."
+        else:
+            first = f"the red cube is {where(cube, self.area)}, {relation(cube, self.pallet_xy)} the pallet."
+        names = {"cube": "the red cube", "pallet": "the pallet"}
+        return f"{first} the pallet is {where(self.pallet_xy, self.area)}. {gripper_phrase(env, names, self.area)}"
 
     def plan(self, env):
         d = env.data

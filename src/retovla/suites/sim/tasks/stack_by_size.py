@@ -11,6 +11,10 @@ Success (simulator state), in the right order and standing:
     (the two half sizes); the 3 cm cube likewise on the 4.5 cm one (within 1.5 cm, 3.75 cm +- 1 cm above);
   - every cube a face up within 10 degrees, none touching the robot, all at rest (< 5 cm/s, < 0.5 rad/s).
 A cube in the wrong place in the order fails the height test of its level; a toppled tower fails both.
+
+Caption (ours): per cube, largest first, that it is stacked where the order wants it (on the platform, on the
+cube one size up) or where it is on a 3 x 3 grid over the placement area and where from the platform; then the
+platform's cell and the gripper.
 """
 
 from __future__ import annotations
@@ -29,13 +33,16 @@ from ..task import (
     box_body,
     document,
     face_up_tilt,
+    gripper_phrase,
     hold,
     move,
     pick,
+    relation,
     sample_apart,
     set_fixed_pos,
     set_free_pose,
     table_height,
+    where,
 )
 from .pick_place import cube_grasp_yaw
 
@@ -47,6 +54,9 @@ INSIDE_MARGIN, HEIGHT_TOLERANCE, UPRIGHT = 0.01, 0.01, np.radians(10)
 #: how far (horizontally) a cube's centre may be from the centre of the cube under it
 CENTRED = {"cube_medium": 0.02, "cube_small": 0.015}
 RED, BLUE = (0.85, 0.1, 0.1, 1), (0.15, 0.3, 0.85, 1)
+#: the captions' words for the bodies
+NAMES = {"cube_large": "the large cube", "cube_medium": "the medium cube", "cube_small": "the small cube"}
+NAMES["platform"] = "the blue platform"
 
 
 class StackBySize(Task):
@@ -56,6 +66,7 @@ class StackBySize(Task):
     cameras = ("top", "side")
     episode_length = 600
     objects = tuple(name for name, _ in CUBES)
+    area = ((-0.14, -0.22), (0.14, 0.22))
 
     def xml(self) -> str:
         cubes = [box_body(name, [half] * 3, RED) for name, half in CUBES]
@@ -103,6 +114,21 @@ class StackBySize(Task):
         m = self.measure(env)
         stacked = all(v["inside"] and v["resting"] and v["tilt"] <= UPRIGHT for v in m["levels"].values())
         return stacked and not m["touching_robot"] and m["at_rest"]
+
+    def caption(self, env) -> str:
+        levels = self.measure(env)["levels"]
+        below = dict(zip([n for n, _ in CUBES[1:]], ["cube_large", "cube_medium"], strict=True)) | {
+            "cube_large": "platform"
+        }
+        parts = []
+        for name, _ in CUBES:
+            if levels[name]["inside"] and levels[name]["resting"]:
+                parts.append(f"{NAMES[name]} is on {NAMES[below[name]]}.")
+            else:
+                xy = env.data.body(name).xpos
+                parts.append(f"{NAMES[name]} is {where(xy, self.area)}, {relation(xy, self.platform_xy)} the platform.")
+        parts.append(f"the blue platform is {where(self.platform_xy, self.area)}.")
+        return " ".join([*parts, gripper_phrase(env, NAMES, self.area)])
 
     def plan(self, env):
         d = env.data
