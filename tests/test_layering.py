@@ -16,6 +16,7 @@ from __future__ import annotations
 import ast
 import functools
 import io
+import os
 import subprocess
 import sys
 import tokenize
@@ -174,7 +175,7 @@ LAYERS: dict[str, str] = {
     "retovla.machine": "base",
     "retovla.page": "base",
     "retovla.register_noise": "base",
-    "retovla": "runtime",  # evaluation, parallel, arms, checkpoints, records, recipe, training, frame_cache, ...
+    "retovla": "runtime",  # evaluation, parallel, arms, checkpoints, records, recipe, training, vlm_pretrain, ...
 }
 #: The layers each layer may import besides its own (modules of this project only; LeRobot and the rest are free).
 MAY_IMPORT: dict[str, set[str]] = {
@@ -350,7 +351,9 @@ def test_the_parser_loads_no_heavy_package():
         "import sys\nfrom retovla.cli import build_parser\nbuild_parser()\n"
         "print(sorted(m for m in ('torch', 'lerobot', 'transformers', 'scipy', 'matplotlib') if m in sys.modules))\n"
     )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    path = os.pathsep.join(p for p in (str(SRC), os.environ.get("PYTHONPATH")) if p)  # this checkout's code
+    env = os.environ | {"PYTHONPATH": path}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     assert done.stdout.strip() == "[]"
 
 
