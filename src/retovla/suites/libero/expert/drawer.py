@@ -61,16 +61,20 @@ class DrawerSkill(Articulated):
         if self.opening is not None:  # part way (`_drawer_for`), 5 mm past it; the pull stops once `_holds`
             travel = self.opening - abs(self.qpos() - self._range_mean("close")) + 0.005
 
+        # part way (goal/3: 12 cm for the bowl, which stands in front of the drawer, 14 cm under its handle) the hand
+        # comes down from 5 cm above the handle, not 12, and pulls at full speed: LIBERO-Goal allows 300 steps
+        high, fast = (0.12, 0.5) if self.opening is None else (0.05, 1.0)
+
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, approach=-pull, **kw)
 
         front = handle + pull * (depth + 0.015)  # the fingertips (1.2 cm ahead of the pads) just clear of it
         return [
-            wp(front + UP * 0.12, GRIPPER_OPEN, tolerance=0.015, max_steps=100),  # above, turned horizontal
+            wp(front + UP * high, GRIPPER_OPEN, tolerance=0.015, max_steps=100),  # above, turned horizontal
             wp(front, GRIPPER_OPEN, tolerance=0.006, max_steps=60),  # straight down in front of the handle
             wp(handle, GRIPPER_OPEN, tolerance=0.005, max_steps=40),  # in: the pads above and below the handle
             wp(handle, GRIPPER_CLOSED, tolerance=1.0, hold_steps=12),
-            wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=90, speed=0.5, until=self._holds),
+            wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=90, speed=fast, until=self._holds),
             wp(handle, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
             wp(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=pull * 0.08),
             # turn pointing down again here, clear of the drawer, not while sweeping over the table later

@@ -9,7 +9,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .goals import Goal, UnsupportedTaskError, parse_goal
-from .waypoints import DRAWER_LIFT, GRIPPER_CLOSED, GRIPPER_OPEN, HAND_OPEN, STALL_STEPS, UP, Skill, Waypoint
+from .waypoints import (
+    DRAWER_LIFT,
+    DRAWER_MARGIN,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    HAND_OPEN,
+    STALL_STEPS,
+    UP,
+    Skill,
+    Waypoint,
+)
 
 if TYPE_CHECKING:
     from .drawer import DrawerSkill
@@ -256,7 +266,7 @@ class PickPlaceExpert(Skill):
         # over a part-opened drawer (goal/3) lower: its far side stretches the arm, and every step counts there
         lift = self.lift_height if self.keep_off is None else DRAWER_LIFT
         carry_z = max(release_z, grasp[2]) + lift
-        self.spot = self._spot()
+        self.spot = self._spot() if self.keep_off is None else self._near_side(self._spot())
         place_xy = target[:2] + self.spot - offset[:2]
 
         def wp(position, gripper, **kw) -> Waypoint:
@@ -327,6 +337,24 @@ class PickPlaceExpert(Skill):
         if self.share < 2:
             return np.zeros(2)
         return np.array([0.6 * half[0] * (2 * self.slot / (self.share - 1) - 1), 0.0])
+
+    def _near_side(self, spot: np.ndarray) -> np.ndarray:
+        """`spot` moved across the pull of the part-opened drawer `keep_off`, towards the robot, as far as keeps the
+        object's footprint `DRAWER_MARGIN` inside the drawer region's box. At the region's middle (goal/3 seed 0) the
+        hand, on the bowl's far rim, stood 0.76 m out from the robot's base, where the stretched arm crept down the
+        last centimetres of the descent for 14 steps."""
+        sim, site = self.env.sim, self.env.object_sites_dict[self.goal.target]
+        site_id = sim.model.site_name2id(site.name)
+        half = np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id]
+        pull = self.keep_off._pull_direction()[:2]
+        across = np.array([-pull[1], pull[0]]) / max(float(np.linalg.norm(pull)), 1e-9)
+        base = np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])[:2]
+        centre = np.array(sim.data.site_xpos[site_id])[:2]
+        if across @ (base - centre) < 0:
+            across = -across
+        span_x, span_y = self._spans(self.goal.obj)
+        room = float(np.abs(across) @ half[:2] - (np.abs(across) @ np.array([span_x, span_y])) / 2 - DRAWER_MARGIN)
+        return spot + across * max(0.0, room - float(across @ spot))
 
     def _open_part(self, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
         """Offset (2,) from a drawer region's centre to the middle of its part open to the sky: rays cast
