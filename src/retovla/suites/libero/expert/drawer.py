@@ -62,8 +62,9 @@ class DrawerSkill(Articulated):
             travel = self.opening - abs(self.qpos() - self._range_mean("close")) + 0.005
 
         # part way (goal/3: 12 cm for the bowl, which stands in front of the drawer, 14 cm under its handle) the hand
-        # comes down from 5 cm above the handle, not 12, and pulls at full speed: LIBERO-Goal allows 300 steps
-        high, fast = (0.12, 0.5) if self.opening is None else (0.05, 1.0)
+        # comes down from 5 cm above the handle, not 12, pulls at full speed, and waits for the fingers only as long as
+        # they take (closed on the handle in 9 steps, open enough to back off in 6): LIBERO-Goal allows 300 steps
+        high, fast, close, release = (0.12, 0.5, 12, 8) if self.opening is None else (0.05, 1.0, 10, 6)
 
         def wp(position, gripper, **kw) -> Waypoint:
             return Waypoint(np.asarray(position, dtype=float), gripper, approach=-pull, **kw)
@@ -73,9 +74,9 @@ class DrawerSkill(Articulated):
             wp(front + UP * high, GRIPPER_OPEN, tolerance=0.015, max_steps=100),  # above, turned horizontal
             wp(front, GRIPPER_OPEN, tolerance=0.006, max_steps=60),  # straight down in front of the handle
             wp(handle, GRIPPER_OPEN, tolerance=0.005, max_steps=40),  # in: the pads above and below the handle
-            wp(handle, GRIPPER_CLOSED, tolerance=1.0, hold_steps=12),
+            wp(handle, GRIPPER_CLOSED, tolerance=1.0, hold_steps=close),
             wp(handle + pull * travel, GRIPPER_CLOSED, tolerance=0.005, max_steps=90, speed=fast, until=self._holds),
-            wp(handle, GRIPPER_OPEN, tolerance=1.0, hold_steps=8, offset=np.zeros(3)),
+            wp(handle, GRIPPER_OPEN, tolerance=1.0, hold_steps=release, offset=np.zeros(3)),
             wp(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=pull * 0.08),
             # turn pointing down again here, clear of the drawer, not while sweeping over the table later
             Waypoint(handle, GRIPPER_OPEN, tolerance=0.02, max_steps=30, offset=UP * 0.08),

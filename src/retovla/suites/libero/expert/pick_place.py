@@ -265,6 +265,7 @@ class PickPlaceExpert(Skill):
         release_z = target_top + self.place_clearance + (grasp[2] - obj_bottom)
         # over a part-opened drawer (goal/3) lower: its far side stretches the arm, and every step counts there
         lift = self.lift_height if self.keep_off is None else DRAWER_LIFT
+        close = 15 if self.keep_off is None else 12  # the fingers shut on goal/3's bowl rim in 12 steps
         carry_z = max(release_z, grasp[2]) + lift
         self.spot = self._spot() if self.keep_off is None else self._near_side(self._spot())
         place_xy = target[:2] + self.spot - offset[:2]
@@ -283,7 +284,7 @@ class PickPlaceExpert(Skill):
             *self._pass_over(above, wp),
             wp(above, GRIPPER_OPEN, tolerance=0.015, max_steps=80),
             wp(grasp, GRIPPER_OPEN, tolerance=0.008, max_steps=40),
-            wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=15),
+            wp(grasp, GRIPPER_CLOSED, tolerance=1.0, hold_steps=close),
             wp(lifted, GRIPPER_CLOSED, tolerance=0.01, max_steps=25, speed=0.25),
             *move_out,  # from under the drawer, before rising
             wp([out[0], out[1], carry_z], GRIPPER_CLOSED, tolerance=0.02, max_steps=60),
