@@ -296,6 +296,16 @@ def test_a_drawer_that_would_stand_over_the_object_opens_only_as_far_as_the_obje
             assert drawer.opening == pytest.approx(pull[0] * span_x + pull[1] * span_y + 0.015)
             assert 0.10 < drawer.opening < 0.14  # the bowl's 10.7 cm, short of LIBERO's "open" (0.14-0.16 m)
             assert drawer.over(pick._boxes(pick.goal.obj))  # fully open, it would stand over the bowl
+            # the bowl goes across the drawer towards the robot (-x here, the pull is along y), its footprint
+            # DRAWER_MARGIN inside the region's box: at the middle the stretched arm crept down the last centimetres
+            site = env.problem.object_sites_dict[pick.goal.target]
+            sim = env.problem.sim
+            site_id = sim.model.site_name2id(site.name)
+            half_x = (np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id])[0]
+            moved = pick._near_side(np.array([0.0, 0.01]))
+            assert moved[1] == pytest.approx(0.01, abs=1e-4)
+            assert moved[0] == pytest.approx(-(half_x - span_x / 2 - 0.015), abs=1e-4)
+            assert pick._near_side(moved) == pytest.approx(moved, abs=1e-9)  # there already: unchanged
     finally:
         env.close()
 
