@@ -78,9 +78,15 @@ def main() -> None:
     parser.add_argument("--demo-size", type=int, default=64)
     parser.add_argument("--out", default="runs/sim/speed.json")
     args = parser.parse_args()
+    if args.demos:
+        # LeRobot's dataset code (torch, torchvision, triton: LLVM) before the first renderer (Mesa's llvmpipe:
+        # its own LLVM): loaded the other way round, triton's import can segfault (google-deepmind/mujoco#644)
+        import lerobot.datasets  # noqa: F401
+    from retovla import machine
     from retovla.suites.sim.tasks import task_names
 
     out = {
+        "machine": machine.describe(),
         "cpu_affinity": sorted(os.sched_getaffinity(0)),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
         "load_average": os.getloadavg(),
