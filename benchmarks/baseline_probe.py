@@ -70,13 +70,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def settings(args: argparse.Namespace):
     from retovla.cli import parse_options
-    from retovla.experiment import PRESETS, preset
+    from retovla.experiment import preset
+    from retovla.presets import preset_settings
 
     given = {"episodes_per_task": args.episodes, "steps": args.steps, "image_size": args.image_size}
     given |= {"eval_episodes": args.eval_episodes, "action_noise": args.action_noise}
     given |= {"eval_workers": args.eval_workers, "vlm": args.vlm}
     if args.option:
-        given["suite_options"] = PRESETS[args.preset].get("suite_options", {}) | parse_options(args.option)
+        given["suite_options"] = preset_settings(args.preset).get("suite_options", {}) | parse_options(args.option)
     overrides = {key: value for key, value in given.items() if value is not None}
     return preset(args.preset, suite=args.suite, tasks=args.tasks, val_episodes=0, **overrides)
 

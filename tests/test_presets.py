@@ -4,7 +4,8 @@ psi = 0.5 (not at any: psi = 1 needs 543 pairs; Table III's per-task rates allow
 
 import pytest
 
-from retovla.experiment import PRESETS, preset
+from retovla.experiment import preset
+from retovla.presets import presets
 from retovla.report import PAPER_SIM_GAIN
 from retovla.stats import mcnemar_minimum_detectable_difference
 
@@ -14,13 +15,13 @@ def paired_episodes(name: str) -> int:
     return len(s.make_suite().tasks()) * s.eval_episodes * len(s.seeds)
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", sorted(presets()))
 def test_every_preset_builds_its_suite_and_arms(name):
     s = preset(name)
     assert s.make_suite().tasks() and s.arms()
 
 
-@pytest.mark.parametrize("name", [n for n in PRESETS if n.endswith("stats")])
+@pytest.mark.parametrize("name", [n for n in presets() if n.endswith("stats")])
 def test_stats_presets_detect_the_papers_simulation_gain_up_to_half_discordance(name):
     n = paired_episodes(name)
     assert mcnemar_minimum_detectable_difference(n, 0.5) <= PAPER_SIM_GAIN, (name, n)

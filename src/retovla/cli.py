@@ -12,16 +12,17 @@ import json
 import os
 import shlex
 import sys
+import textwrap
 from pathlib import Path
 
 from . import records
 from .data_check import check_dataset
 from .export.cli import add_export_parser
 from .page import render_markdown, write_page
-from .recipe import STARTS, GpuRecipe, gpu_target
+from .presets import preset_settings, presets_help
+from .recipe import STARTS, GpuRecipe, gpu_target, recipe_targets
 from .serving.cli import add_serving_parsers
-from .suites import DataBudget, EvalRun, get_suite
-from .suites.libero.cli import add_libero_parser
+from .suites import DataBudget, EvalRun, get_suite, suite_classes
 from .vlm_pretrain_settings import PretrainSettings
 
 
@@ -131,7 +132,7 @@ def _recipe(args: argparse.Namespace) -> None:
 
 
 def _run(args: argparse.Namespace) -> None:
-    from .experiment import PRESETS, preset, run_experiment  # heavy: the whole job (LeRobot, torch, scipy)
+    from .experiment import preset, run_experiment  # heavy: the whole job (LeRobot, torch, scipy)
 
     overrides = {
         name: value
@@ -152,7 +153,8 @@ def _run(args: argparse.Namespace) -> None:
         if value is not None
     }
     if args.option:
-        overrides["suite_options"] = {**PRESETS[args.preset].get("suite_options", {}), **parse_options(args.option)}
+        given = preset_settings(args.preset).get("suite_options", {})
+        overrides["suite_options"] = {**given, **parse_options(args.option)}
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
     if args.registers is not None:
@@ -242,21 +244,27 @@ def _check_data(args: argparse.Namespace) -> None:
     print(f"{args.dataset}: no problems found")
 
 
-SUITE_HELP = "a suite, SUITE[:SELECTION]: metaworld:spatial (or metaworld:push-v3,reach-v3), libero:libero_spatial, toy"
+def suite_help() -> str:
+    """`--suite`'s help, from the registry: each suite's spellings (`Suite.examples`, else its name)."""
+    return "a suite, SUITE[:SELECTION]: " + ", ".join(c.examples or n for n, c in suite_classes().items())
+
+
+def _suites_epilog() -> str:
+    """`retovla --help`'s list of the registry's suites, each with what it is (`Suite.summary`)."""
+    lines = [f"  {n:<10} {c.summary or c.title}" for n, c in suite_classes().items()]
+    return "suites (--suite NAME[:SELECTION] of generate, evaluate, run, analyze):\n" + "\n".join(lines)
 
 
 def _suite_arguments(parser: argparse.ArgumentParser, default: str | None = "metaworld:spatial") -> None:
-    """--suite, --tasks and --option: one spelling of a suite for every command."""
+    """--suite, --tasks and --option: one spelling of a suite for every command (their help from the registry)."""
     shown = f" (default: {default})" if default else " (default: the preset's)"
-    parser.add_argument("--suite", default=default, help=SUITE_HELP + shown)
-    parser.add_argument("--tasks", default=None, help="some of the suite's tasks (LIBERO: indices such as 0,3)")
+    classes = suite_classes()
+    tasks = "; ".join(f"{n}: {c.tasks_help}" for n, c in classes.items() if c.tasks_help)
+    options = "; ".join(f"{n} {c.option_examples}" for n, c in classes.items() if c.option_examples)
+    parser.add_argument("--suite", default=default, help=suite_help() + shown)
+    parser.add_argument("--tasks", default=None, help=f"some of the suite's tasks ({tasks})")
     parser.add_argument(
-        "--option",
-        action="append",
-        default=None,
-        metavar="KEY=VALUE",
-        help="a suite option, repeatable: metaworld cameras=corner2,topview episode_length=150; libero "
-        "fast_render=false; toy frames=12",
+        "--option", action="append", default=None, metavar="KEY=VALUE", help=f"a suite option, repeatable: {options}"
     )
 
 
@@ -285,11 +293,7 @@ def _add_run(sub) -> None:
     p.add_argument(
         "--preset",
         default="default",
-        help="default (metaworld:spatial, about 10 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
-        "task), precision (four Meta-World precision tasks where SmolVLA is off the floor: docs/benchmark.md), "
-        "precision-stats (the same, 3 seeds, 300 paired episodes), libero (libero:libero_spatial, see README for "
-        "its time), libero-stats, sim (the paper's five simulation tasks, about 80 min here), sim-stats (the same, "
-        "3 seeds, 450 paired episodes: a GPU run), demo (the toy task, minutes), minimal and libero-minimal (tests)",
+        help=presets_help(),
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")
@@ -562,20 +566,17 @@ def _add_best_checkpoint(sub) -> None:
 
 def _add_recipe(sub) -> None:
     d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(GpuRecipe)})  # defaults, for --help
+    targets = recipe_targets()
     p = sub.add_parser(
         "recipe",
         help="print a suite's paper-scale GPU commands: its data, both arms trained, evaluated, the tables",
         description="The paper's budget (100k steps, batch 64, K=0 vs K=2) with the schedule decaying over the "
         "run and the execution horizon stated, on a suite that has such a recipe: any data preparation, "
         "lerobot-train for both arms, `retovla evaluate` of each, `retovla tables`. Prints the shell script, runs "
-        "nothing. The choices and their sources: docs/libero.md and docs/sim.md ('GPU recipe').",
+        f"nothing. The choices and their sources: {' and '.join(t.docs for t in targets.values())} ('GPU recipe').",
     )
-    p.add_argument(
-        "--suite",
-        required=True,
-        help="the suite's registry name: libero (the paper's benchmark, its four suites) or sim (the paper's five "
-        "simulation tasks, Table III)",
-    )
+    having = " or ".join(f"{name} ({suite_classes()[name].summary or name})" for name in targets)
+    p.add_argument("--suite", required=True, help=f"the suite's registry name: {having}")
     p.add_argument(
         "--start",
         choices=list(STARTS),
@@ -625,7 +626,7 @@ def _add_analyze(sub) -> None:
         help="also: N held-out episodes per task of --suite: masses by outcome, noise in closed loop, the gate "
         "along episodes against the gripper-object distance (default: 0)",
     )
-    p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {SUITE_HELP}")
+    p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {suite_help()}")
     p.add_argument("--episode-length", type=int, default=None, help="with --rollouts: step limit (the suite's)")
     p.set_defaults(func=_analyze)
 
@@ -662,8 +663,13 @@ def _add_check_data(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
-        description="RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot "
-        "plugin `--policy.type=retovla`; these commands build the offline pieces around it.",
+        description=textwrap.fill(
+            "RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot plugin "
+            "`--policy.type=retovla`; these commands build the offline pieces around it.",
+            width=100,
+        ),
+        epilog=_suites_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -683,7 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serving_parsers(sub)  # serve, robot-client
     add_export_parser(sub)  # export (ONNX)
-    add_libero_parser(sub)
+    for suite in suite_classes().values():
+        suite.add_cli(sub)  # a suite's own commands (retovla libero ...)
     return parser
 
 

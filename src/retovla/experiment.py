@@ -43,6 +43,7 @@ from .checkpoints import best_step, record_checkpoints
 from .evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
 from .pairs import batch_spec, record_pair_videos
 from .parallel import EvalPool
+from .presets import preset_settings
 from .records import check_data, data_listing_path
 from .report import write_report
 from .suites import DataBudget, EvalRun, Suite, get_suite
@@ -138,124 +139,9 @@ class ExperimentSettings:
         return plan_arms(self.registers, self.gates)
 
 
-#: Named budgets. "default" takes about 10 minutes on 2 CPU cores (9.1 min, docs/performance.md); "stats" is
-#: the statistically meaningful run (3 training seeds, 50 held-out episodes per task); "demo" the toy task in
-#: minutes; "minimal" and "libero-minimal" are for tests.
-PRESETS: dict[str, dict] = {
-    "default": {},
-    "stats": {"seeds": (0, 1, 2), "eval_episodes": 50, "episodes_per_task": 20, "steps": 4000, "val_episodes": 10},
-    # one LIBERO-Spatial task, the budget where SmolVLA learns on 2 CPU cores in about 2 h (docs/libero.md, "The
-    # `libero` preset: a CPU budget where SmolVLA learns"): 50 scripted demos at 64 px, 4000 steps; test on init
-    # states 0-19
-    "libero": {
-        "suite": "libero:libero_spatial",
-        "tasks": "0",
-        "episodes_per_task": 50,
-        "action_noise": 0.0,
-        "steps": 4000,
-        "eval_episodes": 20,
-        "eval_episode_length": 280,
-        "val_episodes": 5,
-    },
-    "libero-stats": {
-        "suite": "libero:libero_spatial",
-        "episodes_per_task": 20,
-        "action_noise": 0.0,
-        "steps": 6000,
-        "eval_episodes": 50,
-        "eval_episode_length": 280,
-        "seeds": (0, 1, 2),
-    },
-    "libero-minimal": {
-        "suite": "libero:libero_spatial",
-        "tasks": "0",
-        "episodes_per_task": 1,
-        "action_noise": 0.0,
-        "steps": 2,
-        "batch_size": 2,
-        "eval_episodes": 1,
-        "eval_episode_length": 5,
-        "val_episodes": 1,
-        "eval_workers": 1,
-        "chunk_size": 4,
-        "n_action_steps": 4,
-    },
-    # the paper's five simulation tasks (suites/sim, Table I cameras): 77 min on the 2-core AMD machine, where
-    # both policies solve none of its 40 episodes (docs/results/sim_preset): a check of the pipeline
-    "sim": {
-        "suite": "sim",
-        "episodes_per_task": 10,
-        "action_noise": 0.1,
-        "steps": 3000,
-        "eval_episodes": 8,
-        "val_episodes": 0,
-    },
-    # the meaningful run on the same five tasks: 450 paired test episodes (5 tasks x 30 x 3 training seeds)
-    # detect +12%p (Table III's MSR gain) at discordance up to psi = 0.5 (docs/benchmark.md, "Power"); 5-8.5 h on 2
-    # CPU cores, most of it simulation (computed: docs/performance.md, "Training throughput")
-    "sim-stats": {
-        "suite": "sim",
-        "seeds": (0, 1, 2),
-        "episodes_per_task": 50,
-        "action_noise": 0.1,
-        "steps": 10000,
-        "eval_episodes": 30,
-        "val_episodes": 5,
-    },
-    # four Meta-World precision tasks the difficulty map found SmolVLA off the floor on (docs/benchmark.md, "The
-    # difficulty map"), with 2.5x the map's demonstrations per task; validation and test run 25 envs at a time
-    "precision": {
-        "suite": "metaworld:precision",
-        "suite_options": {"episode_length": 200},
-        "episodes_per_task": 50,
-        "steps": 10000,
-        "eval_episodes": 25,
-        "val_episodes": 5,
-        "eval_batch_size": 25,
-    },
-    # the same, 3 training seeds: 300 paired test episodes detect +12%p (Table III's MSR gain) with 80% power at
-    # discordance up to psi = 0.55 (tests/test_presets.py checks psi = 0.5)
-    "precision-stats": {
-        "suite": "metaworld:precision",
-        "suite_options": {"episode_length": 200},
-        "seeds": (0, 1, 2),
-        "episodes_per_task": 50,
-        "steps": 10000,
-        "eval_episodes": 25,
-        "val_episodes": 5,
-        "eval_batch_size": 25,
-    },
-    # the toy spatial task (target seen only in the image): SmolVLA vs RetoVLA in minutes
-    "demo": {
-        "suite": "toy",
-        "episodes_per_task": 40,
-        "action_noise": 0.05,
-        "eval_episodes": 40,
-        "val_episodes": 10,
-        "chunk_size": 4,
-        "n_action_steps": 4,
-        "policy_extra": {"num_steps": 10},
-    },
-    "minimal": {
-        "suite": "metaworld:button-press-topdown-v3",
-        "suite_options": {"episode_length": 100},
-        "episodes_per_task": 1,
-        "steps": 4,
-        "batch_size": 2,
-        "eval_episodes": 2,
-        "eval_episode_length": 10,
-        "val_episodes": 1,
-        "eval_workers": 1,
-        "chunk_size": 4,
-        "n_action_steps": 4,
-    },
-}
-
-
 def preset(name: str, **overrides) -> ExperimentSettings:
-    if name not in PRESETS:
-        raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(PRESETS)}.")
-    s = replace(ExperimentSettings(**PRESETS[name]), **overrides)
+    """The settings of a preset (`retovla.presets`: the general ones and each suite's), with `overrides`, checked."""
+    s = replace(ExperimentSettings(**preset_settings(name)), **overrides)
     suite = s.make_suite()  # an unknown suite, task or option fails here, before anything runs
     s.arms()  # and so do unknown gate modes
     if s.video_pairs < 0:

@@ -31,15 +31,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .suites import SUITES, GpuTarget, suite_class
+from .suites import GpuTarget, suite_class, suite_classes
 
 STARTS = {
     "vlm": ("load_vlm_weights", "true"),
     "smolvla_base": ("pretrained_path", "lerobot/smolvla_base"),
 }
 REGISTERS = (0, 2)  # the baseline and the paper's two Register Tokens
-#: the suite whose recipe a report names when its own suite has none: the paper's benchmark (Sec. IV-A)
-PAPER_BENCHMARK = "libero"
+
+
+def recipe_targets() -> dict[str, GpuTarget]:
+    """{suite name: its paper-scale target} of the registry's suites that have one (`Suite.gpu_target`)."""
+    targets = {name: cls.gpu_target() for name, cls in suite_classes().items()}
+    return {name: target for name, target in targets.items() if target is not None}
 
 
 def gpu_target(name: str) -> GpuTarget:
@@ -48,8 +52,8 @@ def gpu_target(name: str) -> GpuTarget:
         raise ValueError(f"the recipe covers a whole suite: give its name ({name.partition(':')[0]}); got {name!r}.")
     target = suite_class(name).gpu_target()
     if target is None:
-        having = [n for n in SUITES if suite_class(n).gpu_target() is not None]
-        raise ValueError(f"the {name} suite has no paper-scale GPU recipe; suites with one: {', '.join(having)}.")
+        having = ", ".join(recipe_targets())
+        raise ValueError(f"the {name} suite has no paper-scale GPU recipe; suites with one: {having}.")
     return target
 
 

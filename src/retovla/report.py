@@ -20,9 +20,8 @@ from .compare import compare as paired_comparison
 from .compare import outcomes
 from .evaluation import summarize_tasks
 from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
-from .recipe import PAPER_BENCHMARK, gpu_target
 from .stats import SE_LABEL, percent, percent_points
-from .suites import get_suite
+from .suites import get_suite, paper_benchmark
 from .training import LOG_LINE
 
 ALPHA = 0.05
@@ -334,7 +333,7 @@ data-parallel training through torchrun, LeRobot 0.7's launch).
 
 def _recipe_paragraph(suite) -> str:
     """Where the report points for the paper's budget: the recipe of its suite, else the paper's benchmark's."""
-    target = suite.gpu_target() or gpu_target(PAPER_BENCHMARK)
+    target = suite.gpu_target() or paper_benchmark().gpu_target()
     prepared = "its demonstrations made first, " if target.prepare else ""
     return (
         "The same comparison at the paper's stated budget, on a GPU machine with hub access: "
@@ -558,6 +557,7 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
 
 
 def _paper_scale_lines(s, suite) -> list[str]:
+    paper = suite if suite.paper_data is not None else paper_benchmark()  # the paper's text of this benchmark
     return [
         PAPER_SCALE.format(
             episodes=s.episodes_per_task * len(suite.tasks()),
@@ -568,8 +568,8 @@ def _paper_scale_lines(s, suite) -> list[str]:
             eval=s.eval_episodes,
             seeds=len(s.seeds),
             horizon=s.n_action_steps,
-            paper_data=suite.paper_data,
-            paper_evaluation=suite.paper_evaluation,
+            paper_data=paper.paper_data,
+            paper_evaluation=paper.paper_evaluation,
             recipe=_recipe_paragraph(suite),
         )
     ]

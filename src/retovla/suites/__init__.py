@@ -5,7 +5,8 @@
     toy                          the toy spatial task
     sim:pick_place               the paper's simulation tasks (sim: all five)
 
-A new benchmark is one folder here with a `Suite` subclass, and one line in `SUITES`.
+A new benchmark is one folder here with a `Suite` subclass, and one line in `SUITES`: the commands' help, the
+main job's presets, `retovla recipe` and LeRobot's env types ask the registry (`suite_classes`) for the rest.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 
-from .base import DataBudget, EvalRun, GpuTarget, Suite, episode
+from .base import DataBudget, EvalRun, GpuTarget, Preset, Suite, episode
 
 #: name -> "module:class" (imported on use, so that importing the registry loads no simulator)
 SUITES: dict[str, str] = {
@@ -35,6 +36,30 @@ def suite_class(spec: str) -> type[Suite]:
     return getattr(importlib.import_module(module), cls)
 
 
+def suite_classes() -> dict[str, type[Suite]]:
+    """{name: `Suite` subclass} of every suite of the registry, in its order (each imported now)."""
+    return {name: suite_class(name) for name in SUITES}
+
+
+def paper_benchmark() -> type[Suite]:
+    """The suite that declares itself the paper's benchmark (`Suite.paper_benchmark`): exactly one does."""
+    found = [cls for cls in suite_classes().values() if cls.paper_benchmark]
+    if len(found) != 1:
+        raise ValueError(f"exactly one suite of the registry is the paper's benchmark; found {len(found)}.")
+    return found[0]
+
+
+def suite_presets() -> dict[str, Preset]:
+    """Every suite's presets of the main job (`Suite.presets`), by name; a name two suites use is an error."""
+    found: dict[str, Preset] = {}
+    for name, cls in suite_classes().items():
+        twice = sorted(set(found) & set(cls.presets))
+        if twice:
+            raise ValueError(f"the {name} suite's presets {', '.join(twice)} have names another suite uses.")
+        found |= cls.presets
+    return found
+
+
 def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) -> Suite:
     """The suite named by `spec` (`name[:selection]`), with its own `options` and a `tasks` filter."""
     suite_cls, selection = suite_class(spec), spec.partition(":")[2]
@@ -45,4 +70,17 @@ def get_suite(spec: str, options: dict | None = None, tasks: str | None = None) 
         raise ValueError(f"{spec}: {err}; this suite's options are: {fields or 'none'}.") from None
 
 
-__all__ = ["SUITES", "DataBudget", "EvalRun", "GpuTarget", "Suite", "episode", "get_suite", "suite_class"]
+__all__ = [
+    "SUITES",
+    "DataBudget",
+    "EvalRun",
+    "GpuTarget",
+    "Preset",
+    "Suite",
+    "episode",
+    "get_suite",
+    "paper_benchmark",
+    "suite_class",
+    "suite_classes",
+    "suite_presets",
+]

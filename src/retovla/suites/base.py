@@ -13,8 +13,12 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
                                               (`retovla recipe`; default None: the suite has none)
   Suite.shifts                                optional: named evaluation conditions off the training
                                               distribution (`EvalRun.shift`; default none)
-  Suite.paper_data                            the paper's side of the report's data row (default: LIBERO's)
-  Suite.paper_evaluation                      the paper's side of its evaluation row (default: LIBERO's)
+  Suite.paper_data                            the paper's side of the report's data row (default None: the
+                                              paper's benchmark's, the suite whose `paper_benchmark` is True)
+  Suite.paper_evaluation                      the paper's side of its evaluation row (default None: the same)
+  Suite.presets                               the main job's presets of this suite (`retovla run --preset`)
+  Suite.add_cli(sub), examples, option_examples, tasks_help, summary
+                                              the suite's own commands and its lines of the `retovla` help
 
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
@@ -29,6 +33,7 @@ dataclass (`Suite.options`); the general budget lives in `DataBudget` and `EvalR
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -131,6 +136,15 @@ class OpenEnvs:
 
 
 @dataclass(frozen=True)
+class Preset:
+    """A named budget of the main job, `retovla run --preset NAME`: `settings` are `ExperimentSettings` fields
+    (the suite's spec among them; results folders are keyed by them), `help` what `retovla run --help` says."""
+
+    help: str
+    settings: dict
+
+
+@dataclass(frozen=True)
 class GpuTarget:
     """Where a suite's paper-scale comparison gets its demonstrations and what it evaluates.
 
@@ -167,16 +181,27 @@ class Suite(ABC):
     validation_start: int = 0
     #: evaluation conditions away from the training distribution (`EvalRun.shift`): name -> what changes
     shifts: ClassVar[dict[str, str]] = {}
-    #: what the paper trained and evaluated on, for the report's "Distance to the paper's scale" (the paper's
-    #: benchmark, LIBERO, unless the suite reproduces another of its experiments)
-    paper_data: str = (
-        "LIBERO Spatial, Object, Goal and 10; image size not stated (SmolVLA's default in LeRobot pads to 512 px)"
-    )
+    #: what the paper trained and evaluated on, for the report's "Distance to the paper's scale", where the suite
+    #: reproduces one of its experiments; None (the default): the paper's benchmark's (`paper_benchmark`)
+    paper_data: ClassVar[str | None] = None
     #: how the paper evaluated that benchmark, the report's "evaluation" row beside `paper_data`
-    paper_evaluation: str = (
-        "trials per task not stated (every per-task rate in the appendix tables is a multiple of 2%, as "
-        "50 trials give; LIBERO has 50 fixed init states per task)"
-    )
+    paper_evaluation: ClassVar[str | None] = None
+    #: True for the paper's own benchmark (one suite of the registry): its paper text and its GPU recipe stand in
+    #: the report of a suite that has none of its own
+    paper_benchmark: ClassVar[bool] = False
+    #: the main job's presets of this suite, `retovla run --preset NAME` (names unique over the registry)
+    presets: ClassVar[dict[str, Preset]] = {}
+    #: the `retovla` help's lines of this suite: `--suite` spellings (default: the name), `--option KEY=VALUE`
+    #: examples, what `--tasks` takes when it is not task names, and what the suite is (one line)
+    examples: ClassVar[str] = ""
+    option_examples: ClassVar[str] = ""
+    tasks_help: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+
+    @classmethod
+    def add_cli(cls, sub: argparse._SubParsersAction) -> None:
+        """Add the suite's own `retovla` commands to `sub` (`retovla libero check`); the default adds none."""
+        return None
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         self.selection = selection

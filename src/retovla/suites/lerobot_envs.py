@@ -50,12 +50,12 @@ def register_env_types() -> dict[str, type]:
     """Import every suite's `lerobot_env` module (registration is all they do); return {env type: config class}.
 
     A suite without such a module simply has no LeRobot env type."""
-    for target in SUITES.values():
-        name = f"{target.partition(':')[0]}.{MODULE}"
-        if importlib.util.find_spec(name) is not None:
-            importlib.import_module(name)
+    packages = tuple(target.partition(":")[0] for target in SUITES.values())
+    for package in packages:
+        if importlib.util.find_spec(f"{package}.{MODULE}") is not None:
+            importlib.import_module(f"{package}.{MODULE}")
     known = EnvConfig.get_known_choices()
-    return {name: cls for name, cls in known.items() if cls.__module__.startswith(f"{__package__}.")}
+    return {name: cls for name, cls in known.items() if cls.__module__.startswith(tuple(f"{p}." for p in packages))}
 
 
 def register_integration(env_type: str, module: str) -> None:

@@ -9,14 +9,17 @@ hf-libero is first imported, never at import time.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import Batch, DataBudget, EvalRun, GpuTarget, OpenEnvs, Suite, episode
+from .cli import add_libero_parser
 from .demos import LiberoDemoSettings, generate_libero_dataset
 from .env import SUITES, check_suite, max_steps, task_languages
 from .evaluation import check_init_states, image_size_for_policy, rollout_batch, vector_env
+from .presets import PRESETS
 from .setup import configure
 
 
@@ -47,6 +50,24 @@ class LiberoSuite(Suite):
     title = "LIBERO"
     Options = LiberoOptions
     validation_start = 500_000  # random-placement seeds (training demos use 0, 1, ...; tests the fixed states)
+    paper_benchmark = True  # the paper's benchmark (Sec. IV-A): its text stands where a suite has none of its own
+    paper_data = (
+        "LIBERO Spatial, Object, Goal and 10; image size not stated (SmolVLA's default in LeRobot pads to 512 px)"
+    )
+    paper_evaluation = (
+        "trials per task not stated (every per-task rate in the appendix tables is a multiple of 2%, as "
+        "50 trials give; LIBERO has 50 fixed init states per task)"
+    )
+    presets = PRESETS
+    examples = "libero:libero_spatial"
+    option_examples = "fast_render=false"
+    tasks_help = "indices such as 0,3"
+    summary = "the paper's benchmark, its four suites"
+
+    @classmethod
+    def add_cli(cls, sub: argparse._SubParsersAction) -> None:
+        """`retovla libero check` and `retovla libero skills`."""
+        add_libero_parser(sub)
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         configure()  # before hf-libero is imported: offline assets, this install's config.yaml

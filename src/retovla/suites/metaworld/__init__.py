@@ -15,6 +15,7 @@ from ..base import Batch, DataBudget, EvalRun, OpenEnvs, Suite, names
 from ..rollout import identity_processors
 from .demos import generate_dataset
 from .env import EVAL_SEED_BASE, SHIFTS, SUITES, VALIDATION_SEED_BASE, EnvSettings, suite_tasks
+from .presets import PRESETS
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class MetaWorldSuite(Suite):
     eval_start = EVAL_SEED_BASE
     validation_start = VALIDATION_SEED_BASE
     shifts = SHIFTS
+    presets = PRESETS
+    examples = "metaworld:spatial (or metaworld:push-v3,reach-v3)"
+    option_examples = "cameras=corner2,topview episode_length=150"
+    summary = "Meta-World's tasks (ML1 task names or the suites of `metaworld/env.py`), the job's default"
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         super().__init__(selection or "spatial", options, tasks)

@@ -22,6 +22,7 @@ from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, GpuTarget, OpenE
 from ..rollout import identity_processors
 from .demos import generate_dataset
 from .env import EVAL_SEED_BASE, VALIDATION_SEED_BASE, check_cameras
+from .presets import PRESETS
 from .scene import CAMERAS
 from .tasks import get_task, task_names
 
@@ -59,6 +60,10 @@ class SimSuite(Suite):
         "trials per task not stated (every rate in Table III is a multiple of 2%, as 50 trials give); how the "
         "starts were drawn is not stated"
     )
+    presets = PRESETS
+    examples = "sim:pick_place (sim: all five)"
+    option_examples = "cameras=top,wrist episode_length=0"
+    summary = "the paper's five simulation tasks, Table III"
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         super().__init__(selection, options, tasks)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..base import GENERATION_FILE, Batch, DataBudget, EvalRun, Suite, episode, names
+from .presets import PRESETS
 from .task import make_toy_dataset, rollout_success
 
 #: Episode i of an evaluation starts from seed EVAL_SEED_BASE + i (validation: VALIDATION_SEED_BASE + i);
@@ -35,6 +36,9 @@ class ToySuite(Suite):
     Options = ToyOptions
     eval_start = EVAL_SEED_BASE
     validation_start = VALIDATION_SEED_BASE
+    presets = PRESETS
+    option_examples = "frames=12"
+    summary = "the toy spatial task (the target seen only in the image)"
 
     def __init__(self, selection: str = "", options: dict | None = None, tasks: str | None = None):
         if selection or tasks:
