@@ -1,13 +1,16 @@
 """register_gate (issue 20): the scalar gate of the paper, its logit form and the per-query gate, in the
 whole model: exact closure, init equivalence, both code paths, training, saving, the optimiser and the analysis."""
 
+import ast
+from pathlib import Path
+
 import pytest
 import torch
 
 from conftest import IMG, flow_inputs, make_batch, policy_fields, train_policy
 from lerobot_policy_retovla import RetoVLAConfig
 from lerobot_policy_retovla.modeling_retovla import REGISTER_PREFIXES, RetoVLAPolicy
-from lerobot_policy_retovla.registers import RegisterGate
+from lerobot_policy_retovla.registers import GATES, RegisterGate
 
 MODES = ("scalar", "logit", "query")
 
@@ -232,3 +235,19 @@ def test_lerobot_train_applies_the_gate_lr_scale(tiny_vlm, tmp_path):
     assert b.abs().item() == pytest.approx(50 * 1e-3, rel=1e-3)  # one step at 50 x lr (1 step: no warmup; eps)
     moved = w[w != 0].abs()
     assert len(moved) > 0 and torch.allclose(moved, torch.full_like(moved, 1e-3), rtol=1e-3)
+
+
+def test_no_module_but_registers_asks_which_gate_mode_it_has():
+    """A gate mode is one class (issue 36 item 4): outside registers.py no code compares a value with a mode's
+    name (`== "query"`, `in ("logit", "query")`); it asks the class (`GATES[mode].in_values`, `per_token`, ...)."""
+    src = Path(__file__).resolve().parents[1] / "src"
+    found = []
+    for path in sorted(src.rglob("*.py")):
+        if path.name == "registers.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Compare):
+                names = {c.value for c in ast.walk(node) if isinstance(c, ast.Constant) and isinstance(c.value, str)}
+                if names & set(GATES):
+                    found.append(f"{path.relative_to(src)}:{node.lineno}")
+    assert not found, found

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from .registers import GATES
+from .registers import GATES, PAPER_GATE
 from .vlm_home import resolve_vlm_name
 
 REGISTER_LAYER_CHOICES = ("last", "all")
@@ -73,7 +73,7 @@ class RetoVLAConfig(SmolVLAConfig):
     num_register_tokens: int = 2
     register_layers: list[int] | str = "last"
     gate_init: float = 0.0
-    register_gate: str = "scalar"
+    register_gate: str = PAPER_GATE
     register_gate_lr_scale: float = 1.0
     aggregator_num_heads: int | None = None
     register_init_std: float = 0.02

@@ -73,6 +73,8 @@ class Gate(nn.Module):
     mode: ClassVar[str]
     in_values: ClassVar[bool] = False  # True: eq. 2-3, sigmoid(g) K_reg, sigmoid(g) V_reg; False: a logit bias
     per_token: ClassVar[bool] = False  # one value per checkpoint: a rollout's trace of it is constant
+    #: what the one value it logs (`forward`) is, where that is not the gate itself (the main report says it)
+    value_note: ClassVar[str | None] = None
     OFFSET_NAMES: ClassVar[str]  # regex of the offset parameters' names under the gate module
     override: float | None
 
@@ -147,6 +149,10 @@ class QueryGate(Gate):
 
     mode: ClassVar[str] = "query"
     per_token: ClassVar[bool] = True
+    value_note: ClassVar[str | None] = (
+        "the mean over layers of sigmoid(b_l): the gate of a token whose w_l . x_i is 0 (each token's own gate is "
+        "sigmoid(w_l . x_i + b_l); docs/gates.md)"
+    )
     OFFSET_NAMES: ClassVar[str] = r"proj\.\d+\.bias"  # every layer's b_l
 
     def __init__(self, dim: int, layers: list[int], init: float = 0.0):
@@ -185,6 +191,8 @@ class QueryGate(Gate):
 #: The gate modes (`register_gate`), one class each; "scalar" is the paper's eq. 2-3.
 GATES: dict[str, type[Gate]] = {g.mode: g for g in (RegisterGate, LogitGate, QueryGate)}
 GATE_MODES = tuple(GATES)
+#: The paper's gate (eq. 2-3): the config's default, and the arms' names without a mode (`k2`).
+PAPER_GATE = RegisterGate.mode
 
 
 class RegisterInjection(nn.Module):
@@ -203,7 +211,7 @@ class RegisterInjection(nn.Module):
         head_dim: int,
         layers: list[int],
         gate_init: float = 0.0,
-        gate: str = "scalar",
+        gate: str = PAPER_GATE,
         expert_dim: int | None = None,
     ):
         super().__init__()

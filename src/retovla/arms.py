@@ -16,9 +16,9 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from lerobot_policy_retovla.registers import GATES
+from lerobot_policy_retovla.registers import GATES, PAPER_GATE
 
-DEFAULT_GATE = "scalar"  # the paper's eq. 2-3
+DEFAULT_GATE = PAPER_GATE  # the paper's eq. 2-3
 _NAME = re.compile(r"k(\d+)(?:_([a-z]+))?")
 
 

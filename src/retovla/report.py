@@ -547,11 +547,8 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
             if run["k"]:
                 shown = ", ".join(f"step {step}: {g:.5f}" for step, g in recorded_gates(run["train"]).items())
                 lines.append(f"- {run_arm(run).label}, seed {run['seed']}: {shown}")
-        if any(GATES[run_arm(run).gate].per_token for run in runs if run["k"]):
-            lines.append(
-                "- the query gate's value is the mean over layers of sigmoid(b_l): the gate of a token whose "
-                "w_l . x_i is 0 (each token's own gate is sigmoid(w_l . x_i + b_l); docs/gates.md)"
-            )
+        modes = dict.fromkeys(run_arm(run).gate for run in runs if run["k"])  # in the runs' order, once each
+        lines += [f"- the {m} gate's value is {GATES[m].value_note}" for m in modes if GATES[m].value_note]
         lines.append("")
     return lines
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from lerobot_policy_retovla.registers import GATES
+from lerobot_policy_retovla.registers import GATES, PAPER_GATE
 
 from ..page import render_markdown, write_page
 from .attention import SIGN_TOL
@@ -85,7 +85,7 @@ _CLOSED_HEADS = {  # (the closed gate keeps M_reg > 0, its Delta A equals the on
 def closed_gate_sentence(result: dict) -> str:
     """The closed gate (sigmoid(g) = 0) against removing the registers, from its M_reg and its Delta A (mean over
     the flow steps): 'differs' only when both differ from no registers, 'equivalent' only when both coincide."""
-    closed, mode = result["closed_gate"], result.get("gate_mode", "scalar")
+    closed, mode = result["closed_gate"], result.get("gate_mode", PAPER_GATE)
     removed = result["action_delta"]["no_registers"]
     keeps, same = closed["M_reg"] > SIGN_TOL, _same_delta(closed["action_delta"], removed)
     mass = f"M_reg = {_f(closed['M_reg'])} of the attention (learned gate: {_f(result['masses']['M_reg'])})"
