@@ -69,9 +69,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def settings(args: argparse.Namespace):
-    from retovla.cli import parse_options
     from retovla.experiment import preset
     from retovla.presets import preset_settings
+    from retovla.suite_args import parse_options
 
     given = {"episodes_per_task": args.episodes, "steps": args.steps, "image_size": args.image_size}
     given |= {"eval_episodes": args.eval_episodes, "action_noise": args.action_noise}
@@ -100,7 +100,7 @@ def eval_path(out: Path, split: str, step: int | None, horizon: int, default_hor
 
 def probe(args: argparse.Namespace) -> list[dict]:
     from retovla import machine
-    from retovla.evaluation import summarize_tasks
+    from retovla.checkpoint_evaluation import summarize_tasks
     from retovla.experiment import build_data, evaluate_run, train
     from retovla.suites.base import GENERATION_FILE
 

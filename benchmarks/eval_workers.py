@@ -29,7 +29,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from retovla import machine
-from retovla.evaluation import PolicySource, evaluate_checkpoint
+from retovla.checkpoint_evaluation import PolicySource, evaluate_checkpoint
 from retovla.parallel import EvalPool, default_workers
 from retovla.suites import EvalRun, get_suite
 

@@ -400,7 +400,7 @@ def _constructed(image: list[float], registers: list[float], k: int) -> dict:
 def test_renormalised_image_mass_separates_the_softmax_share():
     """Registers that only join the softmax scale every weight by (1 - M_reg): the raw Delta M_img is
     positive, the renormalised one is 0. Registers that also take the image's share: both positive."""
-    from retovla.analysis.report import reading
+    from retovla.analysis.analysis_report import reading
     from retovla.analysis.run import compare_with_baseline
 
     image = [0.6, 0.5, 0.7, 0.55, 0.65, 0.45]
@@ -427,8 +427,8 @@ def test_renormalised_image_mass_separates_the_softmax_share():
 
 
 def test_analysis_report_states_both_measures(tiny_vlm, tmp_path):
+    from retovla.analysis.analysis_report import write_analysis_report
     from retovla.analysis.plots import plot_analysis
-    from retovla.analysis.report import write_analysis_report
     from retovla.analysis.run import analyze, compare_with_baseline
 
     batch = make_batch(batch_size=3, with_action=False)
@@ -563,8 +563,8 @@ def test_gate_vs_distance_spearman_and_bins():
 def test_gate_trace_report_plots_and_json(tiny_vlm, tmp_path):
     import json
 
+    from retovla.analysis.analysis_report import write_analysis_report
     from retovla.analysis.plots import plot_analysis
-    from retovla.analysis.report import write_analysis_report
     from retovla.analysis.run import analyze
 
     policy = make_policy(tiny_vlm, register_gate="query")
@@ -610,7 +610,7 @@ NOT_THEIRS = "is not attributable to the registers"
 
 def test_reading_supports_only_on_the_injected_layers_own_test():
     """The reading needs the injected layer's renormalised Delta M_img itself significantly positive per episode."""
-    from retovla.analysis.report import reading
+    from retovla.analysis.analysis_report import reading
 
     text = reading(_comparison(0.0005, 0.0030), [3])  # the injected layer carries it, layer 1 is smaller
     assert SUPPORTS in text and NOT_THEIRS not in text
@@ -631,7 +631,7 @@ def test_reading_supports_only_on_the_injected_layers_own_test():
 def test_reading_says_when_a_layer_without_registers_matches_the_injected_one():
     """The query-gate job: +0.0011 at the injected layer 3 against +0.0015 at layer 1 (no registers), both
     significant; and the default job's sign flip, +0.0026 at layer 1 against -0.0005 at layer 3."""
-    from retovla.analysis.report import reading
+    from retovla.analysis.analysis_report import reading
 
     for layer1, layer3 in ((0.0015, 0.0011), (0.0011, 0.0011), (0.0026, -0.0005)):
         text = reading(_comparison(layer1, layer3), [3])
@@ -657,7 +657,7 @@ def _gate_result(closed_m_reg: float, closed_delta: float, removed: float, mode:
 def test_closed_gate_sentence_follows_its_numbers():
     """'differs from removing the registers' only when the closed gate keeps M_reg and its Delta A differs; the
     query gate's closed M_reg = 0 and Delta A = the one without registers (0.2008) say they coincide."""
-    from retovla.analysis.report import closed_gate_sentence
+    from retovla.analysis.analysis_report import closed_gate_sentence
 
     differs, same = "therefore differs from removing the registers", "a closed gate is equivalent to no registers"
     text = closed_gate_sentence(_gate_result(0.031, 0.1500, 0.1620, "scalar"))
@@ -676,7 +676,7 @@ def test_closed_gate_sentence_follows_its_numbers():
 
 
 def test_baseline_sentence_says_agree_only_when_the_masses_do():
-    from retovla.analysis.report import baseline_sentence
+    from retovla.analysis.analysis_report import baseline_sentence
 
     masses = {"M_img": 0.5881, "M_img_renorm": 0.5881 + 1e-7}
     agree = "K = 0, so its two image masses agree"
@@ -723,7 +723,7 @@ def test_image_mass_delta_per_layer_episode_test():
 def test_gate_reading_follows_spearman():
     """'larger far from the object' only for a significant positive rho, 'opens as the gripper approaches' only
     for a significant negative one, neither at p >= 0.05 or for a constant gate."""
-    from retovla.analysis.report import _gate_reading
+    from retovla.analysis.analysis_report import _gate_reading
 
     far, near, none = "the gate is larger far from the object", "the gate opens as the gripper approaches", "no monot"
     chunks = [{"gate": {"min": 0.35, "max": 0.63}}]

@@ -60,7 +60,7 @@ def _bfloat16_checkpoint(tiny_vlm, path):
 
 
 def test_load_checkpoint_float32_casts_every_weight_exactly(tiny_vlm, tmp_path):
-    from retovla.evaluation import load_checkpoint
+    from retovla.checkpoint_evaluation import load_checkpoint
 
     _bfloat16_checkpoint(tiny_vlm, tmp_path)
     saved, _, _ = load_checkpoint(tmp_path)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from retovla.experiment import preset, run_experiment, train
-from retovla.report import compare, training_curves
+from retovla.report import compare_arms, training_curves
 from retovla.stats import mcnemar_exact
 
 
@@ -29,7 +29,7 @@ def test_compare_pairs_by_seed_and_pools_over_training_seeds():
         return {"seed": seed, "k": k, "eval": {"episodes": episodes}}
 
     runs = [run(0, 0, [1, 0, 0, 0]), run(0, 2, [1, 1, 1, 0]), run(1, 0, [0, 0, 0, 0]), run(1, 2, [0, 1, 0, 0])]
-    cmp = compare(runs, ["t"], 0, 2)
+    cmp = compare_arms(runs, ["t"], 0, 2)
     row = cmp["rows"]["t"]
     assert (row["n"], row["base"], row["new"]) == (8, 1, 4)
     assert (row["mcnemar"]["only_first"], row["mcnemar"]["only_second"]) == (0, 3)
@@ -197,7 +197,7 @@ def test_records_carry_a_run_to_a_new_checkout_without_checkpoints(minimal_run, 
     comparisons and loss curves; data that differ from the records' are named."""
     import shutil
 
-    from retovla import evaluation, experiment
+    from retovla import checkpoint_evaluation, experiment
     from retovla.cli import main
 
     settings, out, report = minimal_run
@@ -223,7 +223,7 @@ def test_records_carry_a_run_to_a_new_checkout_without_checkpoints(minimal_run, 
     for name in ("train", "eval", "data"):
         (out / name).rename(hidden / name)
     monkeypatch.setattr(experiment, "run_lerobot_train", lambda *a, **k: pytest.fail("trained again"))
-    monkeypatch.setattr(evaluation, "evaluate_checkpoint", lambda *a, **k: pytest.fail("evaluated again"))
+    monkeypatch.setattr(checkpoint_evaluation, "evaluate_checkpoint", lambda *a, **k: pytest.fail("evaluated again"))
     try:
         shutil.copytree(records, out, dirs_exist_ok=True)
         run_experiment(settings, out)

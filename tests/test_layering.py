@@ -163,6 +163,7 @@ LAYERS: dict[str, str] = {
     "lerobot_policy_retovla": "plugin",  # the policy: LeRobot, torch, transformers; never the toolkit
     "lerobot_env_retovla": "env plugin",  # LeRobot's env types: registration only
     "retovla.cli": "cli",
+    "retovla.suite_args": "cli",
     "retovla.experiment": "job",
     "retovla.report": "report",
     "retovla.pairs": "report",
@@ -175,7 +176,7 @@ LAYERS: dict[str, str] = {
     "retovla.machine": "base",
     "retovla.page": "base",
     "retovla.register_noise": "base",
-    "retovla": "runtime",  # evaluation, parallel, arms, checkpoints, records, recipe, training, vlm_pretrain, ...
+    "retovla": "runtime",  # checkpoint_evaluation, parallel, presets, arms, checkpoints, records, recipe, training, ...
 }
 #: The layers each layer may import besides its own (modules of this project only; LeRobot and the rest are free).
 MAY_IMPORT: dict[str, set[str]] = {
@@ -195,7 +196,7 @@ MAY_IMPORT: dict[str, set[str]] = {
 ROOT_PACKAGE = "retovla"
 #: The suites' shared modules (the contract, the registry, what every suite uses): they never name a suite.
 SUITES_CORE = ("retovla.suites", "retovla.suites.base", "retovla.suites.rollout", "retovla.suites.demos")
-SUITES_CORE += ("retovla.suites.expert", "retovla.suites.lerobot_envs")
+SUITES_CORE += ("retovla.suites.expert_policy", "retovla.suites.lerobot_envs")
 
 
 def layer(module: str) -> str:
@@ -372,9 +373,11 @@ def test_a_deferred_import_without_a_reason_is_found(tmp_path):
 def test_the_graph_sees_the_packages_and_their_imports():
     modules = module_files()
     graph = import_graph(modules, module_level_only=False)
-    assert {"retovla.evaluation", "retovla.suites.base", "lerobot_policy_retovla.modeling_retovla"} <= set(modules)
+    assert {"retovla.checkpoint_evaluation", "retovla.suites.base", "lerobot_policy_retovla.modeling_retovla"} <= set(
+        modules
+    )
     assert "retovla.suites.rollout" in graph["retovla.suites.base"]  # relative, module level
-    assert "retovla.parallel" in graph["retovla.evaluation"]
+    assert "retovla.parallel" in graph["retovla.checkpoint_evaluation"]
     assert "retovla.suites" in graph["retovla.parallel"]
 
 

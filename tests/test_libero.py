@@ -200,7 +200,7 @@ def test_generation_refuses_bad_input(tmp_path, libero_dataset):
 def test_trained_checkpoint_evaluates_on_libero_init_states(libero_dataset, tiny_vlm, tmp_path):
     """lerobot-train on the recorded demos -> checkpoint -> `retovla evaluate --suite libero:...` -> tables."""
     from conftest import train_policy
-    from retovla.evaluation import PolicySource, evaluate_checkpoint
+    from retovla.checkpoint_evaluation import PolicySource, evaluate_checkpoint
     from retovla.suites import EvalRun, get_suite
     from retovla.suites.libero.tables import tables_markdown
     from retovla.training import lerobot_train_command, run_lerobot_train

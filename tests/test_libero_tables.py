@@ -6,8 +6,8 @@ import json
 
 import pytest
 
+from retovla.checkpoint_evaluation import load_results
 from retovla.compare import outcomes
-from retovla.evaluation import load_results
 from retovla.stats import paired_difference_interval
 from retovla.suites.base import episode
 from retovla.suites.libero.tables import compare_suite, skill_breakdown, tables_markdown

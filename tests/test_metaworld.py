@@ -7,7 +7,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
 from conftest import IMG, MW_TASK, train_policy
-from retovla.evaluation import load_checkpoint
+from retovla.checkpoint_evaluation import load_checkpoint
 from retovla.suites import EvalRun, get_suite
 from retovla.suites.metaworld.demos import generate_dataset
 from retovla.suites.metaworld.env import EVAL_SEED_BASE, SUITES, EnvSettings, make_env, suite_tasks
@@ -184,8 +184,8 @@ def test_workers_and_shards_give_the_serial_episodes(checkpoint, tmp_path):
     reward (issue 14 part 3); a batch does not depend on the batches before it (its noise is seeded by its start)."""
     import json
 
+    from retovla.checkpoint_evaluation import PolicySource, evaluate_checkpoint, merge_shards, save_results
     from retovla.cli import main
-    from retovla.evaluation import PolicySource, evaluate_checkpoint, merge_shards, save_results
 
     suite = get_suite(f"metaworld:{TASK},drawer-close-v3")
     run, source = EvalRun(2, episode_length=8), PolicySource(str(checkpoint), n_action_steps=2)
@@ -217,7 +217,7 @@ def test_one_pool_serves_several_evaluations_as_their_own_pools_do(checkpoint):
     when its workers switch policies in between (two sources: 2 and 1 actions executed per chunk)."""
     import json
 
-    from retovla.evaluation import PolicySource, evaluate_checkpoint
+    from retovla.checkpoint_evaluation import PolicySource, evaluate_checkpoint
     from retovla.parallel import EvalPool
 
     suite, run = get_suite(f"metaworld:{TASK}"), EvalRun(2, episode_length=8)

@@ -131,8 +131,8 @@ def _result(checkpoint: str, successes: list[bool], split: str = "validation", t
 
 
 def test_the_best_checkpoint_pools_a_trainings_validation_files_and_refuses_test_ones(tmp_path, capsys):
+    from retovla.checkpoint_evaluation import save_results
     from retovla.checkpoints import best_checkpoint
-    from retovla.evaluation import save_results
 
     def model(step: str, run: str = "k2") -> str:
         return f"outputs/{run}/checkpoints/{step}/pretrained_model"

@@ -152,8 +152,8 @@ def test_msr_standard_error_reproduces_the_papers_tables(table):
 
 def test_every_comparison_carries_the_papers_se():
     """Table IV's real-world rates as 50 episodes per task: compare(), its table, LIBERO's table, results_table."""
+    from retovla.checkpoint_evaluation import results_table, summarize_tasks
     from retovla.compare import compare, outcomes
-    from retovla.evaluation import results_table, summarize_tasks
     from retovla.report import table_markdown
     from retovla.stats import mean_and_standard_error
     from retovla.suites.libero.tables import compare_suite, suite_table

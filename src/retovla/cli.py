@@ -22,7 +22,8 @@ from .page import render_markdown, write_page
 from .presets import preset_settings, presets_help
 from .recipe import STARTS, GpuRecipe, gpu_target, recipe_targets
 from .serving.cli import add_serving_parsers
-from .suites import DataBudget, EvalRun, get_suite, suite_classes
+from .suite_args import parse_options, suite_arguments, suite_from_args, suite_help, suites_epilog
+from .suites import DataBudget, EvalRun, suite_classes
 from .vlm_pretrain_settings import PretrainSettings
 
 
@@ -32,35 +33,8 @@ def _tiny_vlm(args: argparse.Namespace) -> None:
     print(ensure_tiny_vlm(args.preset, rebuild=args.rebuild))
 
 
-def _suite(args: argparse.Namespace):
-    """The suite `--suite` names, with `--tasks` and `--option KEY=VALUE` (the suite's own settings)."""
-    return get_suite(args.suite, parse_options(args.option), args.tasks)
-
-
-def parse_options(pairs: list[str] | None) -> dict:
-    """`--option KEY=VALUE` pairs as a suite's options (true/false, comma lists and integers read as such)."""
-    options = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--option takes KEY=VALUE (e.g. cameras=corner2,topview); got {pair!r}.")
-        options[key.strip().replace("-", "_")] = _option_value(value.strip())
-    return options
-
-
-def _option_value(text: str):
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    if "," in text:
-        return tuple(part.strip() for part in text.split(",") if part.strip())
-    try:
-        return int(text)
-    except ValueError:
-        return text
-
-
 def _generate(args: argparse.Namespace) -> None:
-    suite = _suite(args)
+    suite = suite_from_args(args)
     report = suite.build_data(Path(args.out), DataBudget(args.episodes, args.image_size, args.action_noise))
     for task, r in report.get("tasks", {}).items():
         print(f"{task}: kept {r.get('successes', r.get('episodes'))}/{r.get('attempts', '?')} expert episodes")
@@ -69,9 +43,16 @@ def _generate(args: argparse.Namespace) -> None:
 
 def _evaluate(args: argparse.Namespace) -> None:
     # scipy (the statistics), LeRobot when the checkpoint loads
-    from .evaluation import PolicySource, evaluate_checkpoint, parse_shard, results_table, save_results, summarize_tasks
+    from .checkpoint_evaluation import (
+        PolicySource,
+        evaluate_checkpoint,
+        parse_shard,
+        results_table,
+        save_results,
+        summarize_tasks,
+    )
 
-    suite = _suite(args)
+    suite = suite_from_args(args)
     source = PolicySource(args.checkpoint, args.n_action_steps, args.device, args.register_noise, args.float32)
     videos_dir = args.videos_dir or str(Path(args.out).parent / "videos")
     run = EvalRun(
@@ -86,7 +67,13 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def _merge(args: argparse.Namespace) -> None:
-    from .evaluation import load_results, merge_shards, results_table, save_results, summarize_tasks  # scipy (stats)
+    from .checkpoint_evaluation import (  # scipy (stats)
+        load_results,
+        merge_shards,
+        results_table,
+        save_results,
+        summarize_tasks,
+    )
 
     merged = merge_shards([load_results(p) for p in args.shards])
     save_results(merged, args.out)
@@ -96,7 +83,7 @@ def _merge(args: argparse.Namespace) -> None:
 
 def _tables(args: argparse.Namespace) -> None:
     # scipy, matplotlib, LeRobot and torch (through the report's modules)
-    from .evaluation import load_results
+    from .checkpoint_evaluation import load_results
     from .report import comparison_tables
 
     plots = Path(args.out).parent if args.out else None
@@ -111,8 +98,8 @@ def _tables(args: argparse.Namespace) -> None:
 
 
 def _best_checkpoint(args: argparse.Namespace) -> None:
+    from .checkpoint_evaluation import load_results
     from .checkpoints import best_checkpoint  # heavy: the plugin's gate classes (LeRobot, torch)
-    from .evaluation import load_results
 
     print(best_checkpoint([load_results(p) for p in args.validation]))
 
@@ -244,30 +231,6 @@ def _check_data(args: argparse.Namespace) -> None:
     print(f"{args.dataset}: no problems found")
 
 
-def suite_help() -> str:
-    """`--suite`'s help, from the registry: each suite's spellings (`Suite.examples`, else its name)."""
-    return "a suite, SUITE[:SELECTION]: " + ", ".join(c.examples or n for n, c in suite_classes().items())
-
-
-def _suites_epilog() -> str:
-    """`retovla --help`'s list of the registry's suites, each with what it is (`Suite.summary`)."""
-    lines = [f"  {n:<10} {c.summary or c.title}" for n, c in suite_classes().items()]
-    return "suites (--suite NAME[:SELECTION] of generate, evaluate, run, analyze):\n" + "\n".join(lines)
-
-
-def _suite_arguments(parser: argparse.ArgumentParser, default: str | None = "metaworld:spatial") -> None:
-    """--suite, --tasks and --option: one spelling of a suite for every command (their help from the registry)."""
-    shown = f" (default: {default})" if default else " (default: the preset's)"
-    classes = suite_classes()
-    tasks = "; ".join(f"{n}: {c.tasks_help}" for n, c in classes.items() if c.tasks_help)
-    options = "; ".join(f"{n} {c.option_examples}" for n, c in classes.items() if c.option_examples)
-    parser.add_argument("--suite", default=default, help=suite_help() + shown)
-    parser.add_argument("--tasks", default=None, help=f"some of the suite's tasks ({tasks})")
-    parser.add_argument(
-        "--option", action="append", default=None, metavar="KEY=VALUE", help=f"a suite option, repeatable: {options}"
-    )
-
-
 def _add_tiny_vlm(sub) -> None:
     p = sub.add_parser(
         "tiny-vlm",
@@ -312,7 +275,7 @@ def _add_run(sub) -> None:
         default=None,
         help="evaluation processes (default: one per core); the episodes are the same for any number",
     )
-    _suite_arguments(p, default=None)
+    suite_arguments(p, default=None)
     p.add_argument(
         "--registers",
         default=None,
@@ -441,7 +404,7 @@ def _add_generate(sub) -> None:
         "and goal positions are only in the images.",
     )
     p.add_argument("--out", required=True, help="new dataset folder (must not exist)")
-    _suite_arguments(p)
+    suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="successful episodes per task (default: 10)")
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels (default: 64)")
     p.add_argument("--action-noise", type=float, default=0.1, help="std of noise on executed actions (default: 0.1)")
@@ -458,7 +421,7 @@ def _add_evaluate(sub) -> None:
         "per-episode JSON (one record shape for every suite) and prints a table.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), or 'expert'")
-    _suite_arguments(p)
+    suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default: 10)")
     p.add_argument("--start", type=int, default=None, help="first env seed / init state (default: the split's first)")
     p.add_argument(
@@ -668,7 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
             "`--policy.type=retovla`; these commands build the offline pieces around it.",
             width=100,
         ),
-        epilog=_suites_epilog(),
+        epilog=suites_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)

@@ -39,8 +39,8 @@ from pathlib import Path
 from lerobot_policy_retovla.vlm_home import ensure_tiny_vlm
 
 from .arms import DEFAULT_GATE, Arm, plan_arms
+from .checkpoint_evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
 from .checkpoints import best_step, record_checkpoints
-from .evaluation import PolicySource, eval_workers, evaluate_checkpoint, save_results
 from .pairs import batch_spec, record_pair_videos
 from .parallel import EvalPool
 from .presets import preset_settings

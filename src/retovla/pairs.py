@@ -18,8 +18,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from .arms import Arm, run_arm
+from .checkpoint_evaluation import save_results
 from .checkpoints import recorded_gates
-from .evaluation import save_results
 from .suites.base import Batch, Suite
 
 #: a pair's kinds, in the order the page shows them

@@ -70,7 +70,7 @@ class EvalPool:
 
     def evaluate(self, source, run, batches: list) -> dict:
         """`suite.evaluate` of `batches` with `source`'s policy; the same records as the serial run."""
-        from tqdm import tqdm  # 0.2 s: loaded when an evaluation runs, not with `evaluation`
+        from tqdm import tqdm  # 0.2 s: loaded when an evaluation runs, not with `checkpoint_evaluation`
 
         started = time.perf_counter()
         protocol = self._pool.submit(_protocol, source, run)

@@ -15,10 +15,10 @@ from lerobot_policy_retovla.registers import GATES
 
 from . import machine
 from .arms import DEFAULT_GATE, Arm, run_arm
+from .checkpoint_evaluation import summarize_tasks
 from .checkpoints import plot_validation, recorded_gates, validation_table
 from .compare import compare as paired_comparison
 from .compare import outcomes
-from .evaluation import summarize_tasks
 from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
 from .stats import SE_LABEL, percent, percent_points
 from .suites import get_suite, paper_benchmark
@@ -53,7 +53,7 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
 
 
 # ------------------------------------------------------------------------------------------ table
-def compare(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str = DEFAULT_GATE) -> dict:
+def compare_arms(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str = DEFAULT_GATE) -> dict:
     """Per-task and overall success of K=base_k vs the arm (K=k, `gate`), pooled over seeds, paired by
     (seed, task, start); with each training seed's mean success over tasks ({seed: {base_k: .., k: ..}})."""
     base, new = Arm(base_k), Arm(k, gate)
@@ -454,7 +454,7 @@ def _verdict_lines(cmp: dict, base_k: int, arm: Arm) -> list[str]:
 def _comparison_section(suite, runs: list[dict], base_k: int, arm: Arm, folder: Path) -> tuple[dict, list[str]]:
     """One comparison, K=base_k vs the arm: its statistics, its table, verdict, suite tables and plot."""
     tasks = suite.tasks()
-    cmp = compare(runs, tasks, base_k, arm.k, arm.gate)
+    cmp = compare_arms(runs, tasks, base_k, arm.k, arm.gate)
     lines = [f"## Success rates: SmolVLA vs {arm.label}", "", *table_markdown(cmp, tasks, arm.label), ""]
     lines += _verdict_lines(cmp, base_k, arm)
     lines += _suite_tables(suite, runs, base_k, arm, folder)
@@ -494,7 +494,7 @@ def _checkpoint_section(
         lines += ["![validation success against training step](validation.png)", ""]
     summary["comparisons_best_on_validation"] = {}
     for arm in arms:
-        cmp = compare(best_runs, tasks, base_k, arm.k, arm.gate)
+        cmp = compare_arms(best_runs, tasks, base_k, arm.k, arm.gate)
         summary["comparisons_best_on_validation"][arm.key] = cmp
         lines += [f"### Best on validation: SmolVLA vs {arm.label}, test starts", ""]
         if all(r["best"]["step"] == r["best"]["last_step"] for r in runs if run_arm(r) in (Arm(base_k), arm)):
@@ -522,7 +522,7 @@ def _shift_sections(s, suite, runs: list[dict], base_k: int, arms: list[Arm], su
             if which == "best" and all("best" not in r or r["best"]["step"] == r["best"]["last_step"] for r in runs):
                 continue
             for arm in arms:
-                cmp = compare(shifted, tasks, base_k, arm.k, arm.gate)
+                cmp = compare_arms(shifted, tasks, base_k, arm.k, arm.gate)
                 summary["comparisons_shifted"][shift].setdefault(which, {})[arm.key] = cmp
                 title = "last checkpoints" if which == "last" else "best on validation"
                 lines += [f"### `{shift}`: SmolVLA vs {arm.label}, {title}", "", *table_markdown(cmp, tasks, arm.label)]

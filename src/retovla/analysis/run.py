@@ -23,9 +23,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..evaluation import load_checkpoint
+from ..checkpoint_evaluation import load_checkpoint
 from ..register_noise import register_noise
 from ..suites import EvalRun, get_suite
+from .analysis_report import write_analysis_report
 from .attention import (
     MASSES,
     SIGN_TOL,
@@ -43,7 +44,6 @@ from .attention import (
 from .gate_trace import GateTracer
 from .maps import difference_maps, mean_maps, model_view
 from .plots import plot_analysis
-from .report import write_analysis_report
 
 # sigmoid(g) forced by the gate sweep; with register_gate="query" sigmoid(b_l), the tokens' gate offset
 GATE_VALUES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)

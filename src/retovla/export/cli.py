@@ -38,7 +38,7 @@ def load_for_export(checkpoint: str | Path):
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    from ..evaluation import check_checkpoint_folder
+    from ..checkpoint_evaluation import check_checkpoint_folder
 
     register_third_party_plugins()  # the retovla policy type and its processor steps
     checkpoint = Path(checkpoint)

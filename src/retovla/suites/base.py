@@ -23,7 +23,7 @@ A suite is a named set of tasks with scripted demonstrations and a closed-loop e
 An evaluation is a grid of batches (`Suite.batches`): per task, `run.batch_size` episodes starting from
 consecutive start ids, the policy's sampling noise seeded with the batch's first start id. A batch depends
 on nothing evaluated before it, so any subset of the grid, in any process, gives the same episodes as the
-whole run (parallel workers and shards: `retovla.evaluation.evaluate_checkpoint`).
+whole run (parallel workers and shards: `retovla.checkpoint_evaluation.evaluate_checkpoint`).
 
 Every episode record has one shape (`episode`): task, start (the env seed or init state it started
 from; the pair (task, start) identifies an episode across policies, so comparisons pair on it),

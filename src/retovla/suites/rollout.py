@@ -1,8 +1,8 @@
 """One batch of a suite's evaluation grid through LeRobot's `eval_policy` (`eval_batch`, what every suite's
 `Suite.rollouts` runs), and the identity processors of a suite or an expert without processors of its own.
 
-Below `retovla.evaluation` (the grid in worker processes or shards, checkpoints, result files), which runs the
-suites, so that the suites never import it. LeRobot and torch are imported when a batch runs, not here.
+Below `retovla.checkpoint_evaluation` (the grid in worker processes or shards, checkpoints, result files),
+which runs the suites, so that the suites never import it. LeRobot and torch are imported when a batch runs, not here.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ noise is seeded with `start`.
 
 from __future__ import annotations
 
-from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert
+from ..expert_policy import ExpertPolicy, ScriptedExpertConfig, bind_expert
 from .env import EnvSettings
 
 __all__ = ["ScriptedExpertConfig", "ScriptedExpertPolicy", "bind_expert", "settings_for_policy", "vector_env"]

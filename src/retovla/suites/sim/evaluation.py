@@ -8,7 +8,7 @@ finished env is not stepped until the next rollout), so a batch costs its longes
 
 from __future__ import annotations
 
-from ..expert import ExpertPolicy, ScriptedExpertConfig, bind_expert  # one config for every scripted expert
+from ..expert_policy import ExpertPolicy, ScriptedExpertConfig, bind_expert  # one config for every scripted expert
 from .env import settings
 
 __all__ = [
