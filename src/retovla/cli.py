@@ -12,16 +12,18 @@ import json
 import os
 import shlex
 import sys
+import textwrap
 from pathlib import Path
 
 from . import records
 from .data_check import check_dataset
 from .export.cli import add_export_parser
 from .page import render_markdown, write_page
-from .recipe import STARTS, GpuRecipe, gpu_target
+from .presets import preset_settings, presets_help
+from .recipe import STARTS, GpuRecipe, gpu_target, recipe_targets
 from .serving.cli import add_serving_parsers
-from .suites import DataBudget, EvalRun, get_suite
-from .suites.libero.cli import add_libero_parser
+from .suite_args import parse_options, suite_arguments, suite_from_args, suite_help, suites_epilog
+from .suites import DataBudget, EvalRun, suite_classes
 from .vlm_pretrain_settings import PretrainSettings
 
 
@@ -31,35 +33,8 @@ def _tiny_vlm(args: argparse.Namespace) -> None:
     print(ensure_tiny_vlm(args.preset, rebuild=args.rebuild))
 
 
-def _suite(args: argparse.Namespace):
-    """The suite `--suite` names, with `--tasks` and `--option KEY=VALUE` (the suite's own settings)."""
-    return get_suite(args.suite, parse_options(args.option), args.tasks)
-
-
-def parse_options(pairs: list[str] | None) -> dict:
-    """`--option KEY=VALUE` pairs as a suite's options (true/false, comma lists and integers read as such)."""
-    options = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--option takes KEY=VALUE (e.g. cameras=corner2,topview); got {pair!r}.")
-        options[key.strip().replace("-", "_")] = _option_value(value.strip())
-    return options
-
-
-def _option_value(text: str):
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    if "," in text:
-        return tuple(part.strip() for part in text.split(",") if part.strip())
-    try:
-        return int(text)
-    except ValueError:
-        return text
-
-
 def _generate(args: argparse.Namespace) -> None:
-    suite = _suite(args)
+    suite = suite_from_args(args)
     report = suite.build_data(Path(args.out), DataBudget(args.episodes, args.image_size, args.action_noise))
     for task, r in report.get("tasks", {}).items():
         print(f"{task}: kept {r.get('successes', r.get('episodes'))}/{r.get('attempts', '?')} expert episodes")
@@ -68,9 +43,16 @@ def _generate(args: argparse.Namespace) -> None:
 
 def _evaluate(args: argparse.Namespace) -> None:
     # scipy (the statistics), LeRobot when the checkpoint loads
-    from .evaluation import PolicySource, evaluate_checkpoint, parse_shard, results_table, save_results, summarize_tasks
+    from .checkpoint_evaluation import (
+        PolicySource,
+        evaluate_checkpoint,
+        parse_shard,
+        results_table,
+        save_results,
+        summarize_tasks,
+    )
 
-    suite = _suite(args)
+    suite = suite_from_args(args)
     source = PolicySource(args.checkpoint, args.n_action_steps, args.device, args.register_noise, args.float32)
     videos_dir = args.videos_dir or str(Path(args.out).parent / "videos")
     run = EvalRun(
@@ -85,7 +67,13 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def _merge(args: argparse.Namespace) -> None:
-    from .evaluation import load_results, merge_shards, results_table, save_results, summarize_tasks  # scipy (stats)
+    from .checkpoint_evaluation import (  # scipy (stats)
+        load_results,
+        merge_shards,
+        results_table,
+        save_results,
+        summarize_tasks,
+    )
 
     merged = merge_shards([load_results(p) for p in args.shards])
     save_results(merged, args.out)
@@ -95,7 +83,7 @@ def _merge(args: argparse.Namespace) -> None:
 
 def _tables(args: argparse.Namespace) -> None:
     # scipy, matplotlib, LeRobot and torch (through the report's modules)
-    from .evaluation import load_results
+    from .checkpoint_evaluation import load_results
     from .report import comparison_tables
 
     plots = Path(args.out).parent if args.out else None
@@ -110,8 +98,8 @@ def _tables(args: argparse.Namespace) -> None:
 
 
 def _best_checkpoint(args: argparse.Namespace) -> None:
+    from .checkpoint_evaluation import load_results
     from .checkpoints import best_checkpoint  # heavy: the plugin's gate classes (LeRobot, torch)
-    from .evaluation import load_results
 
     print(best_checkpoint([load_results(p) for p in args.validation]))
 
@@ -131,7 +119,7 @@ def _recipe(args: argparse.Namespace) -> None:
 
 
 def _run(args: argparse.Namespace) -> None:
-    from .experiment import PRESETS, preset, run_experiment  # heavy: the whole job (LeRobot, torch, scipy)
+    from .experiment import preset, run_experiment  # heavy: the whole job (LeRobot, torch, scipy)
 
     overrides = {
         name: value
@@ -152,7 +140,8 @@ def _run(args: argparse.Namespace) -> None:
         if value is not None
     }
     if args.option:
-        overrides["suite_options"] = {**PRESETS[args.preset].get("suite_options", {}), **parse_options(args.option)}
+        given = preset_settings(args.preset).get("suite_options", {})
+        overrides["suite_options"] = {**given, **parse_options(args.option)}
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
     if args.registers is not None:
@@ -242,24 +231,6 @@ def _check_data(args: argparse.Namespace) -> None:
     print(f"{args.dataset}: no problems found")
 
 
-SUITE_HELP = "a suite, SUITE[:SELECTION]: metaworld:spatial (or metaworld:push-v3,reach-v3), libero:libero_spatial, toy"
-
-
-def _suite_arguments(parser: argparse.ArgumentParser, default: str | None = "metaworld:spatial") -> None:
-    """--suite, --tasks and --option: one spelling of a suite for every command."""
-    shown = f" (default: {default})" if default else " (default: the preset's)"
-    parser.add_argument("--suite", default=default, help=SUITE_HELP + shown)
-    parser.add_argument("--tasks", default=None, help="some of the suite's tasks (LIBERO: indices such as 0,3)")
-    parser.add_argument(
-        "--option",
-        action="append",
-        default=None,
-        metavar="KEY=VALUE",
-        help="a suite option, repeatable: metaworld cameras=corner2,topview episode_length=150; libero "
-        "fast_render=false; toy frames=12",
-    )
-
-
 def _add_tiny_vlm(sub) -> None:
     p = sub.add_parser(
         "tiny-vlm",
@@ -285,11 +256,7 @@ def _add_run(sub) -> None:
     p.add_argument(
         "--preset",
         default="default",
-        help="default (metaworld:spatial, about 10 min on 2 CPU cores), stats (3 seeds, 50 held-out episodes per "
-        "task), precision (four Meta-World precision tasks where SmolVLA is off the floor: docs/benchmark.md), "
-        "precision-stats (the same, 3 seeds, 300 paired episodes), libero (libero:libero_spatial, see README for "
-        "its time), libero-stats, sim (the paper's five simulation tasks, about 80 min here), sim-stats (the same, "
-        "3 seeds, 450 paired episodes: a GPU run), demo (the toy task, minutes), minimal and libero-minimal (tests)",
+        help=presets_help(),
     )
     p.add_argument("--out", default="runs/main", help="output folder (default: runs/main)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (mean ± std over seeds)")
@@ -308,7 +275,7 @@ def _add_run(sub) -> None:
         default=None,
         help="evaluation processes (default: one per core); the episodes are the same for any number",
     )
-    _suite_arguments(p, default=None)
+    suite_arguments(p, default=None)
     p.add_argument(
         "--registers",
         default=None,
@@ -437,7 +404,7 @@ def _add_generate(sub) -> None:
         "and goal positions are only in the images.",
     )
     p.add_argument("--out", required=True, help="new dataset folder (must not exist)")
-    _suite_arguments(p)
+    suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="successful episodes per task (default: 10)")
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels (default: 64)")
     p.add_argument("--action-noise", type=float, default=0.1, help="std of noise on executed actions (default: 0.1)")
@@ -454,7 +421,7 @@ def _add_evaluate(sub) -> None:
         "per-episode JSON (one record shape for every suite) and prints a table.",
     )
     p.add_argument("checkpoint", help="checkpoint folder (.../pretrained_model), or 'expert'")
-    _suite_arguments(p)
+    suite_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default: 10)")
     p.add_argument("--start", type=int, default=None, help="first env seed / init state (default: the split's first)")
     p.add_argument(
@@ -562,20 +529,17 @@ def _add_best_checkpoint(sub) -> None:
 
 def _add_recipe(sub) -> None:
     d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(GpuRecipe)})  # defaults, for --help
+    targets = recipe_targets()
     p = sub.add_parser(
         "recipe",
         help="print a suite's paper-scale GPU commands: its data, both arms trained, evaluated, the tables",
         description="The paper's budget (100k steps, batch 64, K=0 vs K=2) with the schedule decaying over the "
         "run and the execution horizon stated, on a suite that has such a recipe: any data preparation, "
         "lerobot-train for both arms, `retovla evaluate` of each, `retovla tables`. Prints the shell script, runs "
-        "nothing. The choices and their sources: docs/libero.md and docs/sim.md ('GPU recipe').",
+        f"nothing. The choices and their sources: {' and '.join(t.docs for t in targets.values())} ('GPU recipe').",
     )
-    p.add_argument(
-        "--suite",
-        required=True,
-        help="the suite's registry name: libero (the paper's benchmark, its four suites) or sim (the paper's five "
-        "simulation tasks, Table III)",
-    )
+    having = " or ".join(f"{name} ({suite_classes()[name].summary or name})" for name in targets)
+    p.add_argument("--suite", required=True, help=f"the suite's registry name: {having}")
     p.add_argument(
         "--start",
         choices=list(STARTS),
@@ -625,7 +589,7 @@ def _add_analyze(sub) -> None:
         help="also: N held-out episodes per task of --suite: masses by outcome, noise in closed loop, the gate "
         "along episodes against the gripper-object distance (default: 0)",
     )
-    p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {SUITE_HELP}")
+    p.add_argument("--suite", default="metaworld:spatial", help=f"with --rollouts: {suite_help()}")
     p.add_argument("--episode-length", type=int, default=None, help="with --rollouts: step limit (the suite's)")
     p.set_defaults(func=_analyze)
 
@@ -662,8 +626,13 @@ def _add_check_data(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="retovla",
-        description="RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot "
-        "plugin `--policy.type=retovla`; these commands build the offline pieces around it.",
+        description=textwrap.fill(
+            "RetoVLA (SmolVLA + register tokens) research toolkit. The policy itself is the LeRobot plugin "
+            "`--policy.type=retovla`; these commands build the offline pieces around it.",
+            width=100,
+        ),
+        epilog=suites_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -683,7 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serving_parsers(sub)  # serve, robot-client
     add_export_parser(sub)  # export (ONNX)
-    add_libero_parser(sub)
+    for suite in suite_classes().values():
+        suite.add_cli(sub)  # a suite's own commands (retovla libero ...)
     return parser
 
 
