@@ -13,6 +13,11 @@ the steps, or `refused` with the expert's reason.
 writes each task's lines to `rates/<suite>_<task>.jsonl` instead, skipping the seeds that file holds
 already, so an interrupted run goes on where it stopped when started again.
 
+    .venv/bin/python benchmarks/libero_expert_rates.py --seeds 100-109 --out heldout libero_goal:3 libero_10
+
+`--seeds` gives the seeds of every argument that names none: `suite:task`, or a whole `suite` (each of its
+tasks); an argument's own seeds (`suite:task:seeds`) still win.
+
     .venv/bin/python benchmarks/libero_expert_rates.py --table rates/*.jsonl > rates.md
 
 prints the per-task table of such lines (several files, one task per file or mixed): successes / attempts
@@ -102,15 +107,24 @@ def seed_list(text: str) -> list[int]:
     return seeds
 
 
-def task_spec(text: str) -> tuple[str, int, list[int]]:
-    """`suite:task:seeds` -> (suite, task, seeds), e.g. `libero_goal:0:0,1,2` or `libero_goal:0:0-19`."""
+def task_spec(text: str, seeds: list[int] | None = None) -> list[tuple[str, int, list[int]]]:
+    """`suite:task:seeds` -> [(suite, task, seeds)], e.g. `libero_goal:0:0,1,2` or `libero_goal:0:0-19`; with
+    `seeds` (`--seeds`) also `suite:task`, and `suite` alone for each of its tasks."""
+    parts = text.split(":")
     try:
-        suite, task, seeds = text.split(":")
-        return suite, int(task), seed_list(seeds)
+        if len(parts) == 3:
+            return [(parts[0], int(parts[1]), seed_list(parts[2]))]
+        if seeds and len(parts) == 2:
+            return [(parts[0], int(parts[1]), seeds)]
+        if seeds and len(parts) == 1 and parts[0]:
+            from retovla.suites.libero.env import task_languages
+
+            return [(parts[0], task, seeds) for task in range(len(task_languages(parts[0])))]
+        raise ValueError
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"{text!r} is not suite:task:seeds (e.g. libero_goal:0:0,1,2 or libero_goal:0:0-19: the task's index,"
-            " then seeds, comma-separated or as a range)"
+            " then seeds, comma-separated or as a range; with --seeds also suite:task or suite)"
         ) from None
 
 
@@ -131,7 +145,8 @@ def run_to_folder(out: Path, suite: str, task: int, seeds: list[int]) -> None:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("specs", nargs="*", type=task_spec, metavar="suite:task:seeds", help="episodes to run")
+    p.add_argument("specs", nargs="*", metavar="suite:task:seeds", help="episodes to run")
+    p.add_argument("--seeds", type=seed_list, metavar="SEEDS", help="seeds of the arguments naming none (100-109)")
     p.add_argument("--table", nargs="+", metavar="FILE", help="print the rate table of these JSON-line files instead")
     p.add_argument(
         "--out", type=Path, metavar="DIR", help="append to DIR/<suite>_<task>.jsonl, skipping seeds it holds already"
@@ -139,6 +154,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if bool(args.specs) == bool(args.table):
         p.error("give either suite:task:seeds arguments (run episodes) or --table FILE ... (print their table)")
+    try:
+        args.specs = [spec for text in args.specs for spec in task_spec(text, args.seeds)]
+    except argparse.ArgumentTypeError as why:
+        p.error(str(why))
     return args
 
 

@@ -366,7 +366,11 @@ def test_the_rates_script_reads_its_arguments_and_names_a_malformed_one():
             rates.parse_args(bad)
     with pytest.raises(Exception, match="suite:task:seeds"):
         rates.task_spec("libero_goal:0")
-    assert rates.task_spec("libero_goal:5:0-3,7") == ("libero_goal", 5, [0, 1, 2, 3, 7])
+    assert rates.task_spec("libero_goal:5:0-3,7") == [("libero_goal", 5, [0, 1, 2, 3, 7])]
+    # --seeds: the seeds of the arguments that name none, a whole suite one task after another; own seeds win
+    args = rates.parse_args(["--seeds", "100-102", "libero_goal:3", "libero_10:9:5", "libero_object"])
+    assert args.specs[:2] == [("libero_goal", 3, [100, 101, 102]), ("libero_10", 9, [5])]
+    assert args.specs[2:] == [("libero_object", task, [100, 101, 102]) for task in range(10)]
 
 
 def test_the_rates_script_resumes_a_folder_without_rerunning_its_seeds(tmp_path, monkeypatch):
