@@ -15,14 +15,13 @@ from lerobot_policy_retovla.registers import GATES
 
 from . import machine
 from .arms import DEFAULT_GATE, Arm, run_arm
+from .checkpoint_evaluation import summarize_tasks
 from .checkpoints import plot_validation, recorded_gates, validation_table
 from .compare import compare as paired_comparison
 from .compare import outcomes
-from .evaluation import summarize_tasks
 from .page import pairs_html, pairs_intro, pairs_markdown, render_markdown, write_page
-from .recipe import PAPER_BENCHMARK, gpu_target
 from .stats import SE_LABEL, percent, percent_points
-from .suites import get_suite
+from .suites import get_suite, paper_benchmark
 from .training import LOG_LINE
 
 ALPHA = 0.05
@@ -54,7 +53,7 @@ def training_curves(record: dict) -> dict[str, dict[int, float]]:
 
 
 # ------------------------------------------------------------------------------------------ table
-def compare(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str = DEFAULT_GATE) -> dict:
+def compare_arms(runs: list[dict], tasks: list[str], base_k: int, k: int, gate: str = DEFAULT_GATE) -> dict:
     """Per-task and overall success of K=base_k vs the arm (K=k, `gate`), pooled over seeds, paired by
     (seed, task, start); with each training seed's mean success over tasks ({seed: {base_k: .., k: ..}})."""
     base, new = Arm(base_k), Arm(k, gate)
@@ -334,7 +333,7 @@ data-parallel training through torchrun, LeRobot 0.7's launch).
 
 def _recipe_paragraph(suite) -> str:
     """Where the report points for the paper's budget: the recipe of its suite, else the paper's benchmark's."""
-    target = suite.gpu_target() or gpu_target(PAPER_BENCHMARK)
+    target = suite.gpu_target() or paper_benchmark().gpu_target()
     prepared = "its demonstrations made first, " if target.prepare else ""
     return (
         "The same comparison at the paper's stated budget, on a GPU machine with hub access: "
@@ -455,7 +454,7 @@ def _verdict_lines(cmp: dict, base_k: int, arm: Arm) -> list[str]:
 def _comparison_section(suite, runs: list[dict], base_k: int, arm: Arm, folder: Path) -> tuple[dict, list[str]]:
     """One comparison, K=base_k vs the arm: its statistics, its table, verdict, suite tables and plot."""
     tasks = suite.tasks()
-    cmp = compare(runs, tasks, base_k, arm.k, arm.gate)
+    cmp = compare_arms(runs, tasks, base_k, arm.k, arm.gate)
     lines = [f"## Success rates: SmolVLA vs {arm.label}", "", *table_markdown(cmp, tasks, arm.label), ""]
     lines += _verdict_lines(cmp, base_k, arm)
     lines += _suite_tables(suite, runs, base_k, arm, folder)
@@ -495,7 +494,7 @@ def _checkpoint_section(
         lines += ["![validation success against training step](validation.png)", ""]
     summary["comparisons_best_on_validation"] = {}
     for arm in arms:
-        cmp = compare(best_runs, tasks, base_k, arm.k, arm.gate)
+        cmp = compare_arms(best_runs, tasks, base_k, arm.k, arm.gate)
         summary["comparisons_best_on_validation"][arm.key] = cmp
         lines += [f"### Best on validation: SmolVLA vs {arm.label}, test starts", ""]
         if all(r["best"]["step"] == r["best"]["last_step"] for r in runs if run_arm(r) in (Arm(base_k), arm)):
@@ -523,7 +522,7 @@ def _shift_sections(s, suite, runs: list[dict], base_k: int, arms: list[Arm], su
             if which == "best" and all("best" not in r or r["best"]["step"] == r["best"]["last_step"] for r in runs):
                 continue
             for arm in arms:
-                cmp = compare(shifted, tasks, base_k, arm.k, arm.gate)
+                cmp = compare_arms(shifted, tasks, base_k, arm.k, arm.gate)
                 summary["comparisons_shifted"][shift].setdefault(which, {})[arm.key] = cmp
                 title = "last checkpoints" if which == "last" else "best on validation"
                 lines += [f"### `{shift}`: SmolVLA vs {arm.label}, {title}", "", *table_markdown(cmp, tasks, arm.label)]
@@ -548,16 +547,14 @@ def _training_section(s, runs: list[dict], folder: Path) -> list[str]:
             if run["k"]:
                 shown = ", ".join(f"step {step}: {g:.5f}" for step, g in recorded_gates(run["train"]).items())
                 lines.append(f"- {run_arm(run).label}, seed {run['seed']}: {shown}")
-        if any(GATES[run_arm(run).gate].per_token for run in runs if run["k"]):
-            lines.append(
-                "- the query gate's value is the mean over layers of sigmoid(b_l): the gate of a token whose "
-                "w_l . x_i is 0 (each token's own gate is sigmoid(w_l . x_i + b_l); docs/gates.md)"
-            )
+        modes = dict.fromkeys(run_arm(run).gate for run in runs if run["k"])  # in the runs' order, once each
+        lines += [f"- the {m} gate's value is {GATES[m].value_note}" for m in modes if GATES[m].value_note]
         lines.append("")
     return lines
 
 
 def _paper_scale_lines(s, suite) -> list[str]:
+    paper = suite if suite.paper_data is not None else paper_benchmark()  # the paper's text of this benchmark
     return [
         PAPER_SCALE.format(
             episodes=s.episodes_per_task * len(suite.tasks()),
@@ -568,8 +565,8 @@ def _paper_scale_lines(s, suite) -> list[str]:
             eval=s.eval_episodes,
             seeds=len(s.seeds),
             horizon=s.n_action_steps,
-            paper_data=suite.paper_data,
-            paper_evaluation=suite.paper_evaluation,
+            paper_data=paper.paper_data,
+            paper_evaluation=paper.paper_evaluation,
             recipe=_recipe_paragraph(suite),
         )
     ]
