@@ -9,8 +9,10 @@ import numpy as np
 
 from .drawer import DrawerSkill
 from .goals import Goal, UnsupportedTaskError, parse_goals
+from .hinge import HingeDoorSkill
 from .knob import KnobSkill
 from .pick_place import PickPlaceExpert
+from .side_insert import SideInsertSkill, StageSkill, overlap
 from .slide import SlideSkill
 from .waypoints import DRAWER_MARGIN, GRIPPER_OPEN, SLIDE_SPAN, Skill, Waypoint
 
@@ -75,6 +77,41 @@ def _drawer_for(env, goal: Goal) -> DrawerSkill:
     return drawer
 
 
+def _door_of(env, fixture_name: str) -> tuple[object, str] | None:
+    """(fixture, joint) of the fixture's one hinge (the microwave's door), else None."""
+    import mujoco  # MuJoCo: loaded with the simulator the expert drives
+
+    try:
+        fixture, joint = _joint_of(env, fixture_name)
+    except UnsupportedTaskError:
+        return None
+    hinge = env.sim.model._model.jnt_type[env.sim.model.joint_name2id(joint)] == mujoco.mjtJoint.mjJNT_HINGE
+    return (fixture, joint) if hinge else None
+
+
+def _through_the_side(env, goal: Goal) -> list[Skill]:
+    """`In` a region under its fixture's roof: staged in front of the opening, then carried in by the handle
+    (`side_insert`); a door of the fixture that leans into the hand's way is first pushed open to the far half of
+    LIBERO's open range (`HingeDoorSkill` with `to`)."""
+    parent = env.object_sites_dict[goal.target].parent_name
+    door = _door_of(env, parent)
+    if door is None:
+        return [StageSkill(env, goal), SideInsertSkill(env, goal)]
+    fixture, joint = door
+    widen = HingeDoorSkill(env, fixture, joint, "open")
+    away = widen._anchor()
+    stage = StageSkill(env, goal, away, widen._moving_geoms)
+
+    def in_the_way() -> bool:
+        low, high = stage.insertion().swept()
+        return overlap(widen._moving_geoms(), low - 0.005, high + 0.005)
+
+    ranges = widen.fixture.object_properties["articulation"]["default_open_ranges"]
+    far = max(ranges, key=lambda q: abs(q - widen._range_mean("close")))  # the wide-open end
+    widen.to, widen.needed = (widen._range_mean("open") + far) / 2, in_the_way
+    return [widen, stage, SideInsertSkill(env, goal, away)]
+
+
 def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -> list[Skill]:
     """The primitives that make one goal predicate hold, in order (opening a closed drawer before putting
     something in it), else UnsupportedTaskError naming why. `goals`: all of the task's, so that objects
@@ -89,8 +126,7 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
             drawer = _drawer_for(env, goal)  # its plan is empty if the drawer is open already
             before = [drawer]
         elif goal.relation == "in" and site is not None and _under_a_roof(env, goal.target):
-            why = "lies under its fixture's roof: putting something in from the side has no primitive"
-            raise UnsupportedTaskError(f"{goal.target} {why}")
+            return _through_the_side(env, goal)
         if _slid(env, goal):
             return [SlideSkill(env, goal)]
         sharing = [g for g in goals if g.relation == "on" and g.target == goal.target] if goal.relation == "on" else []
@@ -107,7 +143,7 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
         return [KnobSkill(env, fixture, joint, goal.relation)]
     if kind == mujoco.mjtJoint.mjJNT_SLIDE:
         return [DrawerSkill(env, fixture, joint, goal.relation)]
-    raise UnsupportedTaskError(f"no primitive to {goal.relation} {goal.obj} (a hinged door)")
+    return [HingeDoorSkill(env, fixture, joint, goal.relation)]  # a door on a hinge (raises unless vertical)
 
 
 class HomeSkill(Skill):
@@ -137,7 +173,9 @@ class TaskExpert:
         for goal in self.goals:
             for primitive in primitives_for(env, goal, self.goals):
                 self.primitives.append(primitive)
-                if isinstance(primitive, DrawerSkill) and primitive.relation == "open":
+                if isinstance(primitive, SideInsertSkill) or (
+                    isinstance(primitive, DrawerSkill) and primitive.relation == "open"
+                ):
                     self.primitives.append(HomeSkill(env, lambda: self.start))
         self.current = 0
 
