@@ -145,6 +145,10 @@ def test_drawer_primitive_opens_the_middle_drawer_by_libero_predicate():
         # two mugs onto two plates: a mug is wider than the open hand both ways and is held across its wall (at
         # the body's origin, the fingertips landed on the rim or the handle)
         ("libero_10", 4, 0, ["PickPlaceExpert", "PickPlaceExpert"]),
+        # "put the yellow and white mug in the microwave and close it": the inside is under the microwave's roof; the
+        # mug is staged in front of it, carried in by its handle (the hand horizontal), and the door pushed shut along
+        # its arc (the first primitive, the door opened wider, has nothing to do at seed 0)
+        ("libero_10", 9, 0, ["HingeDoorSkill", "StageSkill", "SideInsertSkill", "HomeSkill", "HingeDoorSkill"]),
     ],
 )
 def test_expert_does_each_goal_in_sequence_by_libero_predicate(suite, task, seed, primitives):
@@ -404,3 +408,24 @@ def test_the_rates_script_resumes_a_folder_without_rerunning_its_seeds(tmp_path,
     assert ran == [[0, 1], [2, 3]]
     seeds = [row["seed"] for row in rates.read_rows([str(tmp_path / "libero_goal_5.jsonl")])]
     assert seeds == [0, 1, 2, 3]
+
+
+def test_the_microwave_door_is_opened_wider_only_where_it_leans_into_the_hands_way():
+    """LIBERO-10/9 at the first reset of a new env: seed 15 draws the door 78 degrees open, its free edge in the way of
+    the hand that carries the mug in; seed 0, 84 degrees, clear of it. The opening is measured from the microwave."""
+    from retovla.suites.libero.expert.side_insert import Opening
+
+    leaning = {}
+    for seed in (15, 0):
+        env = make_env("libero_10", 9, image_size=48, init_states=False, fast_render=True)
+        try:
+            env.reset(seed=seed)
+            widen = TaskExpert(env.problem).primitives[0]
+            assert type(widen).__name__ == "HingeDoorSkill" and widen.relation == "open"
+            leaning[seed] = widen.needed()
+            opening = Opening.of(env.problem, "microwave_1_heating_region")
+        finally:
+            env.close()
+        np.testing.assert_allclose(opening.inward, [0.0, 1.0, 0.0], atol=1e-9)  # in through the front, along +y
+        assert opening.floor < opening.roof and opening.walls[0] < opening.walls[1]
+    assert leaning == {15: True, 0: False}

@@ -6,7 +6,7 @@ has two or three), done one after another by `TaskExpert` (`parse_goals` does a 
 drawer closed first would shut out what goes in). Poses come from the simulator (`sim.data`), a
 joint's state from `sim.data.qpos` judged by LIBERO's own test of that joint (`is_open`, `turn_on`,
 ...), and success is LIBERO's own predicate over the whole goal (`env.check_success()`). A predicate
-with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as the microwave's) raises
+with no primitive (`Up`, a door on a hinge that is not vertical, an inside with no single open side) raises
 `UnsupportedTaskError`, so no demonstration is faked. The primitives:
 
 - `PickPlaceExpert`: `On a b` / `In a b`, a grasp and a carry (below); an `In` into a closed drawer
@@ -17,6 +17,14 @@ with no primitive (`Up`, a hinged door, an `In` under a fixture's roof such as t
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
   twists the wrist.
+- `HingeDoorSkill`: `Close` (or `Open`) of a door on a vertical hinge (the microwave's): the side of the hand
+  pointing down, its closed fingers along the door, pushes the door's face along its arc about the hinge; also
+  opens a door wider when it leans into the way of a carry (`to`).
+- `StageSkill` and `SideInsertSkill`: `In` a region under its fixture's roof (the microwave's inside, 14.4 cm
+  tall, with one open side found by rays from the region, `Opening`): the object is first put down in front of the
+  opening with its handle towards the hand (a top-down grasp across its wall), then held by the handle with the
+  hand horizontal and pointing in, lifted over the inside's floor, carried in and set down (`Insertion`: where the
+  hand's box, 20.8 cm wide, stays clear of the fixture).
 - `HomeSkill`: back to the start pose after a horizontal grasp, before the next primitive.
 
 Control: OSC_POSE deltas at 20 Hz, a[0:3] = position (the controller moves at most 0.05 m per unit),
@@ -40,7 +48,8 @@ taken turned up to 30 degrees and moved along it, where the palm's footprint mee
 plate going onto a region of the table is held by its rim and slid there (`SlideSkill`).
 
 The package, a module a part: goals.py (the goal predicates), waypoints.py (`Waypoint`, `Skill`, the gains),
-pick_place.py, slide.py, articulated.py (what drawer.py and knob.py share), drawer.py, knob.py, task_expert.py
+pick_place.py, slide.py, articulated.py (what drawer.py, knob.py and hinge.py share), drawer.py, knob.py, hinge.py,
+side_insert.py, task_expert.py
 (`TaskExpert`, `primitives_for`, `HomeSkill`). Every public name is importable from here.
 """
 
@@ -49,8 +58,10 @@ from __future__ import annotations
 from .articulated import Articulated
 from .drawer import DrawerSkill
 from .goals import PREDICATES, Goal, UnsupportedTaskError, parse_goal, parse_goals
+from .hinge import HingeDoorSkill
 from .knob import KnobSkill
 from .pick_place import PickPlaceExpert
+from .side_insert import Insertion, Opening, SideInsertSkill, StageSkill
 from .slide import SlideSkill
 from .task_expert import HomeSkill, TaskExpert, primitives_for
 from .waypoints import (
@@ -90,11 +101,16 @@ __all__ = [
     "Articulated",
     "DrawerSkill",
     "Goal",
+    "HingeDoorSkill",
     "HomeSkill",
+    "Insertion",
     "KnobSkill",
+    "Opening",
     "PickPlaceExpert",
+    "SideInsertSkill",
     "Skill",
     "SlideSkill",
+    "StageSkill",
     "TaskExpert",
     "UnsupportedTaskError",
     "Waypoint",

@@ -31,19 +31,21 @@ class HingeDoorSkill(Articulated):
     pressed against its stop); then backs off and rises.
     """
 
+    contact = 0.55  # where along the door the hand pushes closing it, as a share of its length from the hinge
+    overshoot = 0.15  # rad past the wanted range's middle (or `to`)
+
     def __init__(self, env, fixture, joint: str, relation: str, to: float | None = None, needed=None) -> None:
         super().__init__(env, fixture, joint, relation)
         self.to = to  # push only until the joint passes this (rad), instead of LIBERO's test (a door opened wider)
         self.needed = needed  # () -> bool: asked at the first step; False leaves the door as it stands
 
+    def _other(self) -> str:
+        return {"close": "open", "open": "close"}[self.relation]
+
     def _holds(self) -> bool:
         if self.to is None:
             return super()._holds()
-        other = {"close": "open", "open": "close"}[self.relation]
-        return (self.qpos() - self.to) * self._sense(self.relation, other) >= 0
-
-    contact = 0.55  # where along the door the hand pushes, as a share of the door's length from the hinge
-    overshoot = 0.15  # rad past the wanted range's middle
+        return (self.qpos() - self.to) * self._sense(self.relation, self._other()) >= 0
 
     def _moving_geoms(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(world centre, world half extents) of each collision geom the hinge moves: the microwave's door hangs
@@ -61,24 +63,47 @@ class HingeDoorSkill(Articulated):
             boxes.append((centre, np.abs(rotation) @ model.geom_aabb[g][3:]))
         return boxes
 
+    def _oriented(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(world centre (3,), rotation (3, 3), local half extents (3,)) of each collision box the hinge moves."""
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        root, boxes = model.jnt_bodyid[self.joint_id], []
+        for g in range(model.ngeom):
+            body = model.geom_bodyid[g]
+            while body not in (0, root):
+                body = model.body_parentid[body]
+            if body == root and model.geom_contype[g] + model.geom_conaffinity[g]:
+                rotation = data.geom_xmat[g].reshape(3, 3)
+                boxes.append((data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3], rotation, model.geom_aabb[g][3:]))
+        return boxes
+
+    def _door(self, spin: float) -> tuple[np.ndarray, np.ndarray, float, float, float]:
+        """(`along` (3,): from the hinge along the door; `lead` (3,): the way its free edge moves; its length from
+        the hinge; how far its trailing face (with whatever stands on it: the handle, closing) reaches behind the
+        hinge's plane; its lower edge's height), from the corners of its collision boxes as they stand (their
+        world-axis bounds, for a door turned 114 degrees, stood 2.5 cm off its face and the hand lagged behind it)."""
+        boxes, anchor = self._oriented(), self._anchor()
+        centre, rotation, half = max(boxes, key=lambda box: float(np.prod(box[2])))  # the door, not its handle
+        flat = [i for i in range(3) if abs(rotation[2, i]) < 0.5]  # its horizontal local axes
+        along = rotation[:, max(flat, key=lambda i: half[i])].copy()
+        along[2] = 0.0
+        along /= max(float(np.linalg.norm(along)), 1e-9)
+        if along @ (centre - anchor) < 0:
+            along = -along
+        lead = spin * np.cross(UP, along)
+        corners = [c + r @ (h * (2 * np.array(s) - 1)) for c, r, h in boxes for s in np.ndindex(2, 2, 2)]
+        length = max(float((corner - anchor) @ along) for corner in corners)
+        trailing = max(float((anchor - corner) @ lead) for corner in corners)
+        return along, lead, length, trailing, min(float(corner[2]) for corner in corners)
+
     def _make_plan(self) -> list[Waypoint]:
         if self._holds() or (self.needed is not None and not self.needed()):
             return []
         axis, anchor = self._axis(), self._anchor()
         if abs(axis[2]) < 0.95:
             raise UnsupportedTaskError(f"{self.joint} is no vertical hinge: no primitive to {self.relation} it")
-        other = {"close": "open", "open": "close"}[self.relation]
-        sense = self._sense(self.relation, other)  # +1: the wanted range lies at higher qpos
+        sense = self._sense(self.relation, self._other())  # +1: the wanted range lies at higher qpos
         spin = sense * float(np.sign(axis[2]))  # +1: the door turns counter-clockwise seen from above
-        boxes = self._moving_geoms()
-        slab = max(boxes, key=lambda box: float(np.prod(box[1])))  # the door itself, not its handle
-        along = np.array([*(slab[0] - anchor)[:2], 0.0])
-        along /= max(float(np.linalg.norm(along)), 1e-9)
-        lead = spin * np.cross(UP, along)  # the way the door's free edge moves
-        corners = [c + h * (2 * np.array(s) - 1) for c, h in boxes for s in np.ndindex(2, 2, 2)]
-        length = max(float((corner - anchor) @ along) for corner in corners)
-        trailing = max(float((anchor - corner) @ lead) for corner in corners)  # its face with the handle, behind
-        bottom = min(float(c[2] - h[2]) for c, h in boxes)
+        along, lead, length, trailing, bottom = self._door(spin)
         offset = trailing + HAND_HALF_THICKNESS - PRESS
         # opened wider (`to`) from its inner face, the hand pushes near the hinge, the palm's outer end 2.6 cm short of
         # the free edge: pushing at `contact`, that end swept 5 cm past the free edge into the mug beside the door
@@ -87,23 +112,21 @@ class HingeDoorSkill(Articulated):
         target = (self._range_mean(self.relation) if self.to is None else self.to) + sense * self.overshoot
         sweep = spin * abs(target - self.qpos())  # rad the door turns, about +z
 
-        def at(angle: float, extra: float = 0.0) -> Waypoint:
+        def at(angle: float, extra: float = 0.0, **kw) -> Waypoint:
             u, forward = _turn(along, angle), _turn(lead, angle)
             position = anchor + radius * u - (offset + extra) * forward
             position[2] = z
-            finger_angle = float(np.arctan2(u[1], u[0]))
-            return Waypoint(position, GRIPPER_CLOSED, tolerance=0.015, max_steps=30, finger_angle=finger_angle)
+            return Waypoint(position, GRIPPER_CLOSED, finger_angle=float(np.arctan2(u[1], u[0])), **kw)
 
-        behind = at(-spin * ARC_STEP, extra=0.03)
-        above = Waypoint(behind.position + UP * 0.2, GRIPPER_CLOSED, 0.015, 100, finger_angle=behind.finger_angle)
-        behind.max_steps = 60
+        behind = at(-spin * ARC_STEP, extra=0.03, tolerance=0.015, max_steps=60)  # off the face, further open
         steps = max(1, int(np.ceil(abs(sweep) / ARC_STEP)))
-        arc = [at(sweep * k / steps) for k in range(1, steps + 1)]
-        for waypoint in arc:
-            waypoint.until = self._holds
+        arc = [at(sweep * k / steps, tolerance=0.015, max_steps=30, until=self._holds) for k in range(1, steps + 1)]
         arc[-1].tolerance, arc[-1].max_steps = 0.003, 60  # past the stop: only LIBERO's test (or the steps) ends it
-        final = arc[-1]
-        back = Waypoint(final.position, GRIPPER_CLOSED, 0.02, 30, finger_angle=final.finger_angle)
-        back.offset = -_turn(lead, sweep) * 0.06
-        rise = Waypoint(final.position, GRIPPER_CLOSED, 0.02, 30, finger_angle=final.finger_angle, offset=UP * 0.1)
-        return [above, behind, *arc, back, rise]
+        end, angle = arc[-1].position, arc[-1].finger_angle
+        return [
+            Waypoint(behind.position + UP * 0.2, GRIPPER_CLOSED, 0.015, 100, finger_angle=behind.finger_angle),
+            behind,
+            *arc,
+            Waypoint(end, GRIPPER_CLOSED, 0.02, 30, finger_angle=angle, offset=-_turn(lead, sweep) * 0.06),
+            Waypoint(end, GRIPPER_CLOSED, 0.02, 30, finger_angle=angle, offset=UP * 0.1),
+        ]

@@ -34,7 +34,7 @@ def _joint_of(env, name: str) -> tuple[object, str]:
 def _under_a_roof(env, region: str) -> bool:
     """A ray straight up from the region's centre meets its own fixture within 0.3 m (a microwave's
     inside, not a basket's or a caddy's): the pick-and-place expert, which lowers objects from above,
-    can not get there."""
+    can not get there; `_through_the_side` does."""
     import mujoco  # MuJoCo: loaded with the simulator the expert drives
 
     site = env.object_sites_dict[region]
