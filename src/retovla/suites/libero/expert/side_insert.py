@@ -14,7 +14,7 @@ from .waypoints import GRIPPER_CLOSED, GRIPPER_OPEN, HAND_OPEN, UP, Waypoint
 
 PALM_FRONT, PALM_BACK = 0.025, 0.126  # m behind the pads (the end effector) along the hand's approach: its box
 CLEAR = 0.01  # m: the clearance kept between the carried object and the fixture's walls
-STAGE_GAP = 0.06  # m: the staged object's far side this far short of the fixture
+STAGE_GAP = 0.02  # m: the staged object's far side this far short of the fixture (at 6 cm the wrist met the other mug)
 
 
 def _owned(model, geom: int, root: int, fixed: bool = False) -> bool:
