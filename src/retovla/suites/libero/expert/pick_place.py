@@ -173,9 +173,7 @@ class PickPlaceExpert(Skill):
                 (np.array([obj[0] + sx * r, obj[1], top - 0.012]), 0.0) for sx in (-1.0, 1.0)
             ]
             if self.keep_off is not None:  # under a drawer (goal/3) the four sides all meet it: every 15 degrees
-                angles = np.radians(np.arange(0.0, 360.0, 15.0))
-                candidates = [(obj + np.array([r * np.cos(a), r * np.sin(a), 0.0]), a) for a in angles]
-                candidates = [(np.array([c[0], c[1], top - 0.012]), a) for c, a in candidates]
+                return self._rim_grasp_by_drawer(obj, r, top - 0.012)
         else:
             # 3 cm below the top, but for a flat object 1.4 cm above its bottom, where the fingertips reach the table
             # (2 cm up, the pads took only the top edge of the 1.8 cm cream cheese box, and it slipped out)
@@ -202,6 +200,29 @@ class PickPlaceExpert(Skill):
             candidates,
             key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
         )
+
+    def _rim_grasp_by_drawer(self, obj: np.ndarray, r: float, z: float) -> tuple[np.ndarray, float]:
+        """(grasp point (3,), finger angle) on a bowl's rim beside the part-opened drawer `keep_off` (goal/3): every 15
+        degrees round the rim, the fingers along the radius or turned off it by up to 30 degrees (the wall still runs
+        across them), wherever the hand's footprint overlaps the drawer or another object's tall box the least, then
+        with the fewest `_blocked` rays, the least turn, the most room.
+
+        The wine bottle's top stands as high over the grasp as the drawer's bottom (12 cm), so both overlaps count
+        alike: the drawer's alone chose the rim next to the bottle (seeds 101, 105, 109: the hand came down on the
+        bottle, 8 cm above the rim, closed on nothing, and the loss showed only at the carry, 135 steps later). Where
+        the drawer's corner stands over the bowl's middle (seed 105) every radial grasp meets one or the other; a
+        turned one (30 degrees) meets neither.
+        """
+        candidates = []
+        for rim in np.radians(np.arange(0.0, 360.0, 15.0)):
+            point = np.array([obj[0] + r * np.cos(rim), obj[1] + r * np.sin(rim), z])
+            for turn in np.radians(np.arange(-30.0, 30.1, 15.0)):
+                angle = rim + turn
+                overlap = max(self._drawer_overlap(point, angle), self._palm_overlap(point, angle))
+                rays, room = self._blocked(point, angle), self._clearance(point)
+                candidates.append((overlap, rays, abs(turn), -room, point, angle))
+        best = min(candidates, key=lambda c: c[:4])
+        return best[4], float(best[5])
 
     def _turned_grasp(self, point: np.ndarray, narrow: float, short: float, long: float) -> tuple[np.ndarray, float]:
         """(grasp point (3,), finger angle) across the short side of an object too long for the open hand the other
