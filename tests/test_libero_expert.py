@@ -310,6 +310,38 @@ def test_a_drawer_that_would_stand_over_the_object_opens_only_as_far_as_the_obje
         env.close()
 
 
+def test_goal3_rim_grasp_keeps_the_hand_off_both_the_drawer_and_the_wine_bottle():
+    """goal/3 seed 105 (a seed first held out): the part-opened drawer's corner stands over the bowl's middle and the
+    wine bottle, whose top is as high over the rim as the drawer's bottom, stands beside it. Every radial rim grasp's
+    footprint meets one or the other by 1 cm or more (the drawer's overlap alone chose the side by the bottle, where
+    the hand came down on it); the grasp taken, its fingers turned off the radius by 30 degrees at most, meets
+    neither."""
+    env = make_env("libero_goal", 3, image_size=48, init_states=False, fast_render=True)
+    try:
+        obs, _ = env.reset(seed=105)
+        expert = TaskExpert(env.problem)
+        while not isinstance(expert.primitives[expert.current], PickPlaceExpert):  # the drawer opened, the hand home
+            obs, *_ = env.step(expert.act(obs["robot_state"]["eef"]["pos"], obs["robot_state"]["eef"]["mat"]))
+        pick = expert.primitives[expert.current]
+        bowl = pick.position(pick.goal.obj)
+        radius, top, _ = pick._geom_extent(pick.goal.obj)
+
+        def overlap(point, angle):
+            return max(pick._drawer_overlap(point, angle), pick._palm_overlap(point, angle))
+
+        rims = np.radians(np.arange(0.0, 360.0, 15.0))
+        radial = [(bowl + (radius - 0.004) * np.array([np.cos(a), np.sin(a), 0.0]), a) for a in rims]
+        radial = [(np.array([p[0], p[1], top - 0.012]), a) for p, a in radial]
+        assert min(overlap(p, a) for p, a in radial) > 0.01
+        point, angle = pick._grasp()
+        assert overlap(point, angle) == 0.0
+        assert np.linalg.norm(point[:2] - bowl[:2]) == pytest.approx(radius - 0.004)  # on the rim
+        rim = np.arctan2(*(point[:2] - bowl[:2])[::-1])
+        assert abs((angle - rim + np.pi) % (2 * np.pi) - np.pi) <= np.radians(30.0) + 1e-9
+    finally:
+        env.close()
+
+
 def test_the_approach_passes_over_an_object_on_the_way():
     """libero_10/1 seed 0: a milk carton lies on its side between the start pose and the cream cheese box. The
     hand reaches a waypoint's height before the end of its move, so it first passes over the box high enough to
