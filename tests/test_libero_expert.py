@@ -22,6 +22,7 @@ from retovla.suites.libero.expert import (
     Waypoint,
     orientation_action,
     parse_goals,
+    primitives_for,
 )
 
 
@@ -440,6 +441,18 @@ def test_the_rates_script_resumes_a_folder_without_rerunning_its_seeds(tmp_path,
     assert ran == [[0, 1], [2, 3]]
     seeds = [row["seed"] for row in rates.read_rows([str(tmp_path / "libero_goal_5.jsonl")])]
     assert seeds == [0, 1, 2, 3]
+
+
+def test_a_shut_hinged_door_is_not_opened_by_a_push_but_refused_by_name():
+    env = make_env("libero_10", 9, image_size=48, init_states=False, fast_render=True)
+    try:
+        env.reset(seed=0)
+        with pytest.raises(UnsupportedTaskError, match="no primitive to open microwave_1"):
+            primitives_for(env.problem, Goal("open", "microwave_1"))
+        (close,) = primitives_for(env.problem, Goal("close", "microwave_1"))
+        assert type(close).__name__ == "HingeDoorSkill"
+    finally:
+        env.close()
 
 
 def test_the_microwave_door_is_opened_wider_only_where_it_leans_into_the_hands_way():

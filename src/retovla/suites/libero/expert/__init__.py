@@ -17,9 +17,10 @@ with no primitive (`Up`, a door on a hinge that is not vertical, an inside with 
   handle (the drawer's front-most box) from the front and pulls; closing pushes the handle in.
 - `KnobSkill`: `TurnOn` / `TurnOff` of the stove: the hand grasps the knob's grip over its hinge and
   twists the wrist.
-- `HingeDoorSkill`: `Close` (or `Open`) of a door on a vertical hinge (the microwave's): the side of the hand
-  pointing down, its closed fingers along the door, pushes the door's face along its arc about the hinge; also
-  opens a door wider when it leans into the way of a carry (`to`).
+- `HingeDoorSkill`: `Close` of a door on a vertical hinge (the microwave's): the side of the hand pointing down,
+  its closed fingers along the door, pushes the door's face along its arc about the hinge; also opens an open
+  door wider when it leans into the way of a carry (`to`). An `Open` of a shut one (pulled by its handle) is
+  refused.
 - `StageSkill` and `SideInsertSkill`: `In` a region under its fixture's roof (the microwave's inside, 14.4 cm
   tall, with one open side found by rays from the region, `Opening`): the object is first put down in front of the
   opening with its handle towards the hand (a top-down grasp across its wall), then held by the handle with the

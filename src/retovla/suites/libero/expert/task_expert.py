@@ -143,7 +143,9 @@ def primitives_for(env, goal: Goal, goals: tuple[Goal, ...] | list[Goal] = ()) -
         return [KnobSkill(env, fixture, joint, goal.relation)]
     if kind == mujoco.mjtJoint.mjJNT_SLIDE:
         return [DrawerSkill(env, fixture, joint, goal.relation)]
-    return [HingeDoorSkill(env, fixture, joint, goal.relation)]  # a door on a hinge (raises unless vertical)
+    if goal.relation == "open":  # a shut door's inner face is inside its fixture: it opens by its handle, pulled
+        raise UnsupportedTaskError(f"no primitive to open {goal.obj} (a door on a hinge, pulled by its handle)")
+    return [HingeDoorSkill(env, fixture, joint, goal.relation)]  # closed by a push (raises unless a vertical hinge)
 
 
 class HomeSkill(Skill):
