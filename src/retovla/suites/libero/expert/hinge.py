@@ -48,23 +48,12 @@ class HingeDoorSkill(Articulated):
         return (self.qpos() - self.to) * self._sense(self.relation, self._other()) >= 0
 
     def _moving_geoms(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(world centre, world half extents) of each collision geom the hinge moves: the microwave's door hangs
-        on a body under the joint's (`microdoorroot`), not on the joint's own."""
-        model, data = self.env.sim.model._model, self.env.sim.data._data
-        root, boxes = model.jnt_bodyid[self.joint_id], []
-        for g in range(model.ngeom):
-            body = model.geom_bodyid[g]
-            while body not in (0, root):
-                body = model.body_parentid[body]
-            if body != root or model.geom_contype[g] + model.geom_conaffinity[g] == 0:
-                continue
-            rotation = data.geom_xmat[g].reshape(3, 3)
-            centre = data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3]
-            boxes.append((centre, np.abs(rotation) @ model.geom_aabb[g][3:]))
-        return boxes
+        """(world centre, world half extents) of each collision geom the hinge moves (`_oriented`, axis-aligned)."""
+        return [(centre, np.abs(rotation) @ half) for centre, rotation, half in self._oriented()]
 
     def _oriented(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """(world centre (3,), rotation (3, 3), local half extents (3,)) of each collision box the hinge moves."""
+        """(world centre (3,), rotation (3, 3), local half extents (3,)) of each collision box the hinge moves: the
+        microwave's door hangs on a body under the joint's (`microdoorroot`), not on the joint's own."""
         model, data = self.env.sim.model._model, self.env.sim.data._data
         root, boxes = model.jnt_bodyid[self.joint_id], []
         for g in range(model.ngeom):
