@@ -347,6 +347,30 @@ def test_goal3_rim_grasp_keeps_the_hand_off_both_the_drawer_and_the_wine_bottle(
         env.close()
 
 
+def test_spatial6_rim_grasp_keeps_off_the_turned_cabinet_and_within_the_arms_reach():
+    """spatial/6 seed 100 (a held-out seed, the first reset of its env): the bowl stands 4 cm from the wooden cabinet,
+    turned 63 degrees, whose corner lies between `_blocked`'s rays. Of the four rim grasps, the one facing the cabinet
+    has the hand's footprint over it (the hand stalled 12 cm above the rim there) and the far one lies beyond the
+    arm's reach (the hand stopped 2 cm short after 80 steps); the one taken is neither, and is the near one."""
+    env = make_env("libero_spatial", 6, image_size=48, init_states=False, fast_render=True)
+    try:
+        env.reset(seed=100)
+        pick = TaskExpert(env.problem).primitives[0]
+        bowl = pick.position(pick.goal.obj)
+        radius, top, _ = pick._geom_extent(pick.goal.obj)
+        fixtures = list(env.problem.fixtures_dict)
+        r, z = radius - 0.004, top - 0.012
+        towards_cabinet = (np.array([bowl[0], bowl[1] - r, z]), np.pi / 2)
+        far, near = (np.array([bowl[0] + r, bowl[1], z]), 0.0), (np.array([bowl[0] - r, bowl[1], z]), 0.0)
+        assert pick._blocked(*towards_cabinet) == 0 and pick._palm_overlap(*towards_cabinet, names=fixtures) > 0.01
+        assert pick._palm_overlap(*far, names=fixtures) == 0.0 and pick._beyond_reach(far[0]) > 0.0
+        point, angle = pick._grasp()
+        assert pick._palm_overlap(point, angle, names=fixtures) == 0.0 and pick._beyond_reach(point) == 0.0
+        assert np.allclose(point, near[0]) and angle == near[1]
+    finally:
+        env.close()
+
+
 def test_the_approach_passes_over_an_object_on_the_way():
     """libero_10/1 seed 0: a milk carton lies on its side between the start pose and the cream cheese box. The
     hand reaches a waypoint's height before the end of its move, so it first passes over the box high enough to

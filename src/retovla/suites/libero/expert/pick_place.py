@@ -10,6 +10,7 @@ import numpy as np
 
 from .goals import Goal, UnsupportedTaskError, parse_goal
 from .waypoints import (
+    ARM_REACH,
     DRAWER_LIFT,
     DRAWER_MARGIN,
     GRIPPER_CLOSED,
@@ -147,11 +148,12 @@ class PickPlaceExpert(Skill):
         boxes = [box for box in self.keep_off._moving_geoms() if box[0][2] + box[1][2] > point[2] + 0.04]
         return max((_footprint_depth(point, finger_angle, *box) for box in boxes), default=0.0)
 
-    def _palm_overlap(self, point: np.ndarray, finger_angle: float) -> float:
+    def _palm_overlap(self, point: np.ndarray, finger_angle: float, names: list[str] | None = None) -> float:
         """How deep (m, 0 when clear) the hand's footprint at a grasp overlaps the deepest collision box of another
-        object standing more than 4 cm above `point`, where the palm's underside would land on it (10/1 seed 16:
-        on the milk carton beside the cream cheese box, 6-9 cm above the grasp)."""
-        boxes = [box for name in self.env.objects_dict if name != self.goal.obj for box in self._boxes(name)]
+        object (or of `names`) standing more than 4 cm above `point`, where the palm's underside would land on it
+        (10/1 seed 16: on the milk carton beside the cream cheese box, 6-9 cm above the grasp)."""
+        names = [n for n in self.env.objects_dict if n != self.goal.obj] if names is None else names
+        boxes = [box for name in names for box in self._boxes(name)]
         tall = [box for box in boxes if box[0][2] + box[1][2] > point[2] + 0.04]
         return max((_footprint_depth(point, finger_angle, *box) for box in tall), default=0.0)
 
@@ -196,10 +198,27 @@ class PickPlaceExpert(Skill):
                 return self._turned_grasp(point, narrow, min(span_x, span_y), max(span_x, span_y))
             sides = [(point, narrow)] + ([(point, other)] if fits else [])
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
+        # a fixture beside the bowl (spatial/6: the wooden cabinet, turned 63 degrees) can stand between `_blocked`'s
+        # rays, under the hand's far end: the rim grasp facing it stalled 12 cm above the rim; and the far rim can lie
+        # beyond the arm's reach (`_beyond_reach`), where the hand stopped 2 cm short of it after 80 steps
+        fixtures = list(getattr(self.env, "fixtures_dict", {}))
         return min(
             candidates,
-            key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), -self._clearance(c[0]), c[1] != np.pi / 2),
+            key=lambda c: (
+                self._drawer_overlap(*c),
+                self._palm_overlap(*c, names=fixtures),
+                self._blocked(*c),
+                self._beyond_reach(c[0]),
+                -self._clearance(c[0]),
+                c[1] != np.pi / 2,
+            ),
         )
+
+    def _beyond_reach(self, point: np.ndarray) -> float:
+        """How far (m, 0 within reach) `point` lies horizontally beyond `ARM_REACH` from the robot's base."""
+        sim = self.env.sim
+        base = np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])[:2]
+        return max(0.0, float(np.linalg.norm(point[:2] - base)) - ARM_REACH)
 
     def _rim_grasp_by_drawer(self, obj: np.ndarray, r: float, z: float) -> tuple[np.ndarray, float]:
         """(grasp point (3,), finger angle) on a bowl's rim beside the part-opened drawer `keep_off` (goal/3): every 15

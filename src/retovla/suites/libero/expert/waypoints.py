@@ -21,6 +21,7 @@ HAND_OPEN = 0.08  # m: the Panda's fingers fully open; a grasp across a wider sp
 SLIDE_SPAN = 0.10  # m: an object wider than this both ways goes onto a region of the table slid, not carried
 DRAWER_MARGIN = 0.015  # m: a drawer opened only as far as an object needs is opened its span and this
 DRAWER_LIFT = 0.05  # m: the carry's height above the release into a part-opened drawer (else lift_height; was 8 cm)
+ARM_REACH = 0.80  # m from the robot base, horizontally: the stretched arm stalled at 0.815 m (spatial/6)
 
 
 @dataclass
