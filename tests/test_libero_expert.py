@@ -350,7 +350,7 @@ def test_goal3_rim_grasp_keeps_the_hand_off_both_the_drawer_and_the_wine_bottle(
 def test_spatial6_rim_grasp_keeps_off_the_turned_cabinet_and_within_the_arms_reach():
     """spatial/6 seed 100 (a held-out seed, the first reset of its env): the bowl stands 4 cm from the wooden cabinet,
     turned 63 degrees, whose corner lies between `_blocked`'s rays. Of the four rim grasps, the one facing the cabinet
-    has the hand's footprint over it (the hand stalled 12 cm above the rim there) and the far one lies beyond the
+    has the hand's footprint over it (the hand stalled 11 cm above the rim there) and the far one lies beyond the
     arm's reach (the hand stopped 2 cm short after 80 steps); the one taken is neither, and is the near one."""
     env = make_env("libero_spatial", 6, image_size=48, init_states=False, fast_render=True)
     try:

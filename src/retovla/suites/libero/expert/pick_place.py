@@ -199,7 +199,7 @@ class PickPlaceExpert(Skill):
             sides = [(point, narrow)] + ([(point, other)] if fits else [])
             return min(sides, key=lambda c: (self._drawer_overlap(*c), self._blocked(*c), c[1] != narrow))
         # a fixture beside the bowl (spatial/6: the wooden cabinet, turned 63 degrees) can stand between `_blocked`'s
-        # rays, under the hand's far end: the rim grasp facing it stalled 12 cm above the rim; and the far rim can lie
+        # rays, under the hand's far end: the rim grasp facing it stalled 11 cm above the rim; and the far rim can lie
         # beyond the arm's reach (`_beyond_reach`), where the hand stopped 2 cm short of it after 80 steps
         fixtures = list(getattr(self.env, "fixtures_dict", {}))
         return min(
