@@ -204,8 +204,7 @@ class PickPlaceExpert(Skill):
         fixtures = list(getattr(self.env, "fixtures_dict", {}))
         return min(
             candidates,
-            key=lambda c: (
-                self._drawer_overlap(*c),
+            key=lambda c: (  # no drawer here: `keep_off` took `_rim_grasp_by_drawer` above
                 self._palm_overlap(*c, names=fixtures),
                 self._blocked(*c),
                 self._beyond_reach(c[0]),
@@ -214,11 +213,14 @@ class PickPlaceExpert(Skill):
             ),
         )
 
+    def _base_xy(self) -> np.ndarray:
+        """(2,) the robot base's position in the table plane."""
+        sim = self.env.sim
+        return np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])[:2]
+
     def _beyond_reach(self, point: np.ndarray) -> float:
         """How far (m, 0 within reach) `point` lies horizontally beyond `ARM_REACH` from the robot's base."""
-        sim = self.env.sim
-        base = np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])[:2]
-        return max(0.0, float(np.linalg.norm(point[:2] - base)) - ARM_REACH)
+        return max(0.0, float(np.linalg.norm(point[:2] - self._base_xy())) - ARM_REACH)
 
     def _rim_grasp_by_drawer(self, obj: np.ndarray, r: float, z: float) -> tuple[np.ndarray, float]:
         """(grasp point (3,), finger angle) on a bowl's rim beside the part-opened drawer `keep_off` (goal/3): every 15
@@ -389,7 +391,7 @@ class PickPlaceExpert(Skill):
         half = np.abs(sim.data.site_xmat[site_id].reshape(3, 3)) @ sim.model.site_size[site_id]
         pull = self.keep_off._pull_direction()[:2]
         across = np.array([-pull[1], pull[0]]) / max(float(np.linalg.norm(pull)), 1e-9)
-        base = np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])[:2]
+        base = self._base_xy()
         centre = np.array(sim.data.site_xpos[site_id])[:2]
         if across @ (base - centre) < 0:
             across = -across
